@@ -1,0 +1,3 @@
+from ematch_jax.cli import main
+
+raise SystemExit(main())

@@ -1,0 +1,1 @@
+"""Event data: DSEC reader, ground-truth codecs, synthetic DSEC-format scenes, loader."""
