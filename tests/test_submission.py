@@ -1,0 +1,255 @@
+"""DSEC submission writer and checker: a valid tiny submission passes, each kind of defect is reported."""
+from __future__ import annotations
+
+import argparse
+import zipfile
+from pathlib import Path
+
+import h5py
+import numpy as np
+import png
+import pytest
+
+from ematch_jax.data.gt_png import read_disparity_png, read_flow_png, write_disparity_png, write_flow_png
+from ematch_jax.errors import DataError, UserFacingError
+from ematch_jax.submission import (
+    check_submission, expected_files, expected_size, format_report, png_name, read_file_indices,
+    write_submission, zip_submission,
+)
+
+H, W = 24, 32
+FLOW_SEQS = {"interlaken_00_b": [820, 830, 840], "thun_01_a": [0, 10]}
+DISP_SEQS = {"zurich_city_13_a": [20, 40], "thun_01_b": [100]}
+
+
+def _dsec_root(tmp_path: Path, *, rectify: bool = True) -> Path:
+    root = tmp_path / "DSEC"
+    (root / "test_forward_optical_flow_timestamps").mkdir(parents=True)
+    (root / "test_disparity_timestamps").mkdir(parents=True)
+    for seq, idx in FLOW_SEQS.items():
+        rows = "".join(f"{1000 + 100 * i}, {1100 + 100 * i}, {j}\n" for i, j in enumerate(idx))
+        (root / "test_forward_optical_flow_timestamps" / f"{seq}.csv").write_text(
+            "# from_timestamp_us, to_timestamp_us, file_index\n" + rows)
+    for seq, idx in DISP_SEQS.items():
+        rows = "".join(f"{5000 + 50 * i}, {j}\n" for i, j in enumerate(idx))
+        (root / "test_disparity_timestamps" / f"{seq}.csv").write_text("# timestamp_us, file_index\n" + rows)
+    if rectify:
+        for seq in list(FLOW_SEQS) + list(DISP_SEQS):
+            d = root / "test_events" / seq / "events" / "left"
+            d.mkdir(parents=True)
+            with h5py.File(d / "rectify_map.h5", "w") as f:
+                f["rectify_map"] = np.zeros((H, W, 2), np.float32)
+    return root
+
+
+def _valid_submission(out: Path, task: str, size=(H, W)) -> Path:
+    rng = np.random.default_rng(0)
+    for seq, idx in (FLOW_SEQS if task == "flow" else DISP_SEQS).items():
+        for i in idx:
+            if task == "flow":
+                write_flow_png(out / seq / png_name(i), rng.normal(0, 3, size + (2,)))
+            else:
+                write_disparity_png(out / seq / png_name(i), rng.uniform(0.5, 10, size))
+    return out
+
+
+def _kinds(report) -> set[str]:
+    return {p.kind for p in report.problems}
+
+
+def _write_png(path: Path, arr: np.ndarray, bitdepth=16, **kw) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    h, w = arr.shape[:2]
+    planes = 1 if arr.ndim == 2 else arr.shape[2]
+    greyscale = planes in (1, 2)
+    alpha = planes in (2, 4)
+    with open(path, "wb") as f:
+        png.Writer(w, h, bitdepth=bitdepth, greyscale=greyscale, alpha=alpha, **kw).write(f, arr.reshape(h, w * planes))
+
+
+def test_read_file_indices_and_expected(tmp_path):
+    root = _dsec_root(tmp_path)
+    assert expected_files(root, "flow") == FLOW_SEQS
+    assert expected_files(root, "disparity") == DISP_SEQS
+    assert expected_size(root, "flow") == (H, W)
+    assert png_name(80) == "000080.png"
+    bad = tmp_path / "bad.csv"
+    bad.write_text("# a, b\n1, 2\n3, x\n")
+    with pytest.raises(DataError, match="bad.csv:3"):
+        read_file_indices(bad)
+    dup = tmp_path / "dup.csv"
+    dup.write_text("1, 2\n3, 2\n")
+    with pytest.raises(DataError, match="duplicate"):
+        read_file_indices(dup)
+    header = tmp_path / "header.csv"
+    header.write_text("timestamp_us, file_index\n10, 4\n")
+    assert read_file_indices(header) == [4]
+    with pytest.raises(DataError, match="test timestamps not found"):
+        expected_files(tmp_path / "nowhere", "flow")
+
+
+def test_size_defaults_to_dsec(tmp_path):
+    root = _dsec_root(tmp_path, rectify=False)
+    assert expected_size(root, "disparity") == (480, 640)
+
+
+@pytest.mark.parametrize("task", ["flow", "disparity"])
+def test_valid_submission_passes_folder_and_zip(tmp_path, task):
+    root = _dsec_root(tmp_path)
+    sub = _valid_submission(tmp_path / "sub", task)
+    rep = check_submission(sub, root, task)
+    assert rep.ok, format_report(rep)
+    assert rep.files_checked == sum(len(v) for v in (FLOW_SEQS if task == "flow" else DISP_SEQS).values())
+    z = zip_submission(sub, tmp_path / "sub.zip")
+    names = zipfile.ZipFile(z).namelist()
+    assert all(n.split("/")[0] in (FLOW_SEQS if task == "flow" else DISP_SEQS) for n in names)
+    assert check_submission(z, root, task).ok
+    assert not (tmp_path / "sub.zip.tmp").exists()
+
+
+def test_flow_defects_all_reported(tmp_path):
+    root = _dsec_root(tmp_path)
+    sub = _valid_submission(tmp_path / "sub", "flow")
+    # missing file, extra index, badly named file, stray file, subfolder
+    (sub / "interlaken_00_b" / "000830.png").unlink()
+    write_flow_png(sub / "interlaken_00_b" / "000850.png", np.zeros((H, W, 2)))
+    (sub / "thun_01_a" / "000010.png").rename(sub / "thun_01_a" / "10.png")
+    (sub / "thun_01_a" / ".DS_Store").write_bytes(b"x")
+    (sub / "thun_01_a" / "nested").mkdir()
+    # extra sequence, file at the root
+    _valid_submission(tmp_path / "other", "flow")
+    (tmp_path / "other" / "thun_01_a").rename(sub / "zurich_city_99_a")
+    (sub / "README.txt").write_text("hi")
+    # wrong bit depth, wrong shape, RGBA, third channel > 1, unreadable
+    seq = sub / "interlaken_00_b"
+    _write_png(seq / "000820.png", np.zeros((H, W, 3), np.uint8), bitdepth=8)
+    _write_png(seq / "000840.png", np.full((H, W + 1, 3), 2**15, np.uint16))
+    rep = check_submission(sub, root, "flow")
+    kinds = _kinds(rep)
+    assert {"missing-file", "extra-file", "extra-folder", "extra-sequence", "bit-depth", "shape"} <= kinds, format_report(rep)
+    text = format_report(rep)
+    assert "000830.png" in text and "000850.png" in text and "'000010.png'" in text and ".DS_Store" in text
+    assert "zurich_city_99_a" in text and "README.txt" in text and "INVALID" in text
+
+    sub2 = _valid_submission(tmp_path / "sub2", "flow")
+    codes = np.full((H, W, 3), 2**15, np.uint16)
+    codes[..., 2] = 2
+    _write_png(sub2 / "thun_01_a" / "000000.png", codes)
+    _write_png(sub2 / "thun_01_a" / "000010.png", np.full((H, W, 4), 1, np.uint16))
+    (sub2 / "interlaken_00_b" / "000820.png").write_bytes(b"\x89PNG\r\n\x1a\ngarbage")
+    rep2 = check_submission(sub2, root, "flow")
+    assert {"flow-third-channel", "channels", "unreadable-png"} == _kinds(rep2), format_report(rep2)
+
+
+def test_missing_sequence_and_wrapped_zip(tmp_path):
+    root = _dsec_root(tmp_path)
+    sub = _valid_submission(tmp_path / "wrap" / "submission", "flow")
+    import shutil
+
+    shutil.rmtree(sub / "thun_01_a")
+    rep = check_submission(sub, root, "flow")
+    assert _kinds(rep) == {"missing-sequence"}
+    assert "thun_01_a" in format_report(rep)
+    # a zip whose sequence folders sit inside a top folder
+    z = tmp_path / "wrapped.zip"
+    with zipfile.ZipFile(z, "w") as zf:
+        for p in sorted(sub.rglob("*.png")):
+            zf.write(p, "submission/" + p.relative_to(sub).as_posix())
+    rep = check_submission(z, root, "flow")
+    assert "layout" in _kinds(rep) and "missing-sequence" in _kinds(rep)
+    assert "root" in format_report(rep)
+
+
+def test_disparity_defects(tmp_path):
+    root = _dsec_root(tmp_path)
+    sub = _valid_submission(tmp_path / "sub", "disparity")
+    _write_png(sub / "zurich_city_13_a" / "000020.png", np.zeros((H, W), np.uint16))  # all invalid
+    _write_png(sub / "zurich_city_13_a" / "000040.png", np.full((H, W), 256 * (W + 5), np.uint16))  # > width
+    _write_png(sub / "thun_01_b" / "000100.png", np.full((H, W, 3), 256, np.uint16))  # RGB
+    rep = check_submission(sub, root, "disparity")
+    assert _kinds(rep) == {"disparity-values", "channels"}
+    assert len(rep.problems) == 3
+    # 8-bit grey
+    _write_png(sub / "thun_01_b" / "000100.png", np.full((H, W), 3, np.uint8), bitdepth=8)
+    assert "bit-depth" in _kinds(check_submission(sub, root, "disparity"))
+
+
+class _FakeTestSet:
+    """Stand-in for DSECFlow/DSECDisparity(root, 'test'): items with voxels, sequence, file_index."""
+
+    def __init__(self, seqs, bins=3):
+        self.items = [(s, i) for s, idx in seqs.items() for i in idx]
+        self.bins = bins
+        self.loaded = 0
+
+    def __len__(self):
+        return len(self.items)
+
+    def __getitem__(self, i):
+        self.loaded += 1
+        s, fi = self.items[i]
+        v = np.full((H, W, self.bins), float(i), np.float32)
+        return {"v0": v, "v1": v + 1, "sequence": s, "file_index": np.int64(fi)}
+
+
+def test_write_submission_values_resume_and_check(tmp_path):
+    root = _dsec_root(tmp_path)
+    calls = []
+
+    def flow_fn(v0, v1):
+        calls.append(v0.shape)
+        b, h, w, _ = v0.shape
+        out = np.zeros((b, h, w, 2), np.float32)
+        out[..., 0] = v0[..., 0] * 0.5 - 1.2345  # distinct per item
+        out[..., 1] = 3.0
+        return out
+
+    ds = _FakeTestSet(FLOW_SEQS)
+    res = write_submission(flow_fn, ds, "flow", tmp_path / "sub", progress=False, size=(H, W))
+    assert res["written"] == 5 and calls[0] == (1, H, W, 3)
+    flow, valid = read_flow_png(tmp_path / "sub" / "thun_01_a" / "000010.png")  # item 4
+    np.testing.assert_allclose(flow[..., 0], round((4 * 0.5 - 1.2345) * 128) / 128, atol=1e-6)
+    np.testing.assert_allclose(flow[..., 1], 3.0)
+    assert valid.all()
+    assert check_submission(tmp_path / "sub", root, "flow").ok
+    # resume after a crash: one file missing, a half-written temp file left; only the missing one is
+    # recomputed and the stale temp file is cleared
+    (tmp_path / "sub" / "thun_01_a" / "000000.png").unlink()
+    (tmp_path / "sub" / "thun_01_a" / "000010.png.tmp").write_bytes(b"half")
+    res = write_submission(flow_fn, ds, "flow", tmp_path / "sub", progress=False)
+    assert res == {"written": 1, "skipped": 4, "folder": str(tmp_path / "sub")}
+    assert not list((tmp_path / "sub").rglob("*.tmp"))
+    assert check_submission(tmp_path / "sub", root, "flow").ok
+
+    def disp_fn(v0, v1):
+        return {"disparity": v0[..., 0] - 2.0}  # negative for item 0, 1: clamped at 0
+
+    res = write_submission(disp_fn, _FakeTestSet(DISP_SEQS), "disparity", tmp_path / "dsub", progress=False)
+    d, _ = read_disparity_png(tmp_path / "dsub" / "thun_01_b" / "000100.png")  # item 2
+    assert np.all(d == 0.0)
+    d, _ = read_disparity_png(tmp_path / "dsub" / "zurich_city_13_a" / "000040.png")  # item 1
+    assert np.all(d == 0.0)
+    # a NaN prediction is refused, nothing half-written
+    with pytest.raises(UserFacingError, match="NaN"):
+        write_submission(lambda a, b: np.full(a.shape[:3] + (2,), np.nan), _FakeTestSet(FLOW_SEQS), "flow",
+                         tmp_path / "nan", progress=False)
+    assert not list((tmp_path / "nan").rglob("*.png"))
+    with pytest.raises(UserFacingError, match="expects"):
+        write_submission(flow_fn, _FakeTestSet(FLOW_SEQS), "flow", tmp_path / "sz", progress=False, size=(480, 640))
+
+
+def test_check_submission_cli(tmp_path, capsys):
+    from ematch_jax.cli import main
+
+    root = _dsec_root(tmp_path)
+    sub = _valid_submission(tmp_path / "sub", "disparity")
+    assert main(["check-submission", str(sub), "--data", str(root), "--task", "disparity", "--quiet",
+                 "--json", str(tmp_path / "r.json")]) == 0
+    assert "OK" in capsys.readouterr().out
+    (sub / "thun_01_b" / "000100.png").unlink()
+    assert main(["check-submission", str(sub), "--data", str(root), "--task", "disparity", "--quiet"]) == 1
+    out = capsys.readouterr().out
+    assert "missing" in out and "000100.png" in out
+    # a wrong --data is a clear error, not a traceback
+    assert main(["check-submission", str(sub), "--data", str(tmp_path), "--task", "disparity"]) == 1
+    assert "test timestamps not found" in capsys.readouterr().err
