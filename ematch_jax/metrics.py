@@ -250,6 +250,7 @@ class MetricAccumulator:
         self._sums: list[np.ndarray] = []  # one (K,) float64 row per frame
         self._seqs: list[str] = []
         self._ids: list[Any] = []
+        self._total = np.zeros(len(_FLOW_SUMS if task == "flow" else _DISP_SUMS))
 
     def __len__(self) -> int:
         return len(self._sums)
@@ -270,6 +271,7 @@ class MetricAccumulator:
         ids = list(ids) if ids is not None else [len(self._sums) + i for i in range(b)]
         if len(ids) != b:
             raise ValueError(f"{len(ids)} ids for a batch of {b}")
+        self._total += sums.sum(axis=0)
         for i in range(b):
             self._sums.append(sums[i])
             self._seqs.append(str(sequences[i]))
@@ -277,6 +279,13 @@ class MetricAccumulator:
         return sums
 
     # -- reporting -------------------------------------------------------------------------------
+
+    def pooled(self) -> dict[str, float | None]:
+        """The pooled metrics so far (cheap: kept as running sums), ``None`` before any valid pixel."""
+        if self._total[0] == 0:
+            return {k: None for k in self.columns}
+        m = _sums_to_metrics(np, self._total, self.task)
+        return {k: float(m[k]) for k in self.columns}
 
     def _report(self, rows: np.ndarray) -> dict[str, Any]:
         n_valid = float(rows[:, 0].sum()) if len(rows) else 0.0
