@@ -1,0 +1,63 @@
+"""Sine position encoding against an independent loop implementation of DETR's recipe."""
+import math
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from ematch_jax.position import add_position, sine_position_encoding
+
+
+def encoding_loops(h, w, f, temperature=10000):
+    out = np.zeros((h, w, 2 * f))
+    for r in range(h):
+        for c in range(w):
+            ay = (r + 1) / (h + 1e-6) * 2 * math.pi
+            ax = (c + 1) / (w + 1e-6) * 2 * math.pi
+            for i in range(f):
+                dim_t = temperature ** (2 * (i // 2) / f)
+                trig = math.sin if i % 2 == 0 else math.cos
+                out[r, c, i] = trig(ay / dim_t)          # pos_y first
+                out[r, c, f + i] = trig(ax / dim_t)      # then pos_x
+    return out
+
+
+def test_encoding_matches_loops():
+    with jax.enable_x64(True):
+        pe = sine_position_encoding(3, 5, num_pos_feats=8, dtype=jnp.float64)
+        chex.assert_shape(pe, (3, 5, 16))
+        chex.assert_type(pe, jnp.float64)
+        np.testing.assert_allclose(pe, encoding_loops(3, 5, 8), atol=1e-12)
+    pe32 = sine_position_encoding(4, 6)
+    chex.assert_shape(pe32, (4, 6, 128))
+    chex.assert_type(pe32, jnp.float32)
+    np.testing.assert_allclose(pe32, encoding_loops(4, 6, 64), atol=2e-6)
+    # first two channels of the first row: sin and cos of the same angle
+    a = 1 / (4 + 1e-6) * 2 * math.pi
+    np.testing.assert_allclose(pe32[0, 3, :2], [math.sin(a), math.cos(a)], atol=1e-6)
+
+
+@pytest.mark.parametrize("splits", [1, 2])
+def test_add_position_windows(splits):
+    rng = np.random.default_rng(0)
+    with jax.enable_x64(True):
+        feat = rng.normal(size=(2, 4, 6, 8))
+        out = add_position(jnp.asarray(feat), splits)
+        chex.assert_type(out, jnp.float64)
+        # the release computes the encoding in float32 even in float64 runs
+        pe = np.asarray(encoding_loops(4 // splits, 6 // splits, 4).astype(np.float32), np.float64)
+        for wy in range(splits):
+            for wx in range(splits):
+                hs, ws = 4 // splits, 6 // splits
+                win = slice(wy * hs, (wy + 1) * hs), slice(wx * ws, (wx + 1) * ws)
+                np.testing.assert_allclose(out[:, win[0], win[1]] - feat[:, win[0], win[1]],
+                                           np.broadcast_to(pe, (2,) + pe.shape),
+                                           atol=3e-6)
+        exact = add_position(jnp.asarray(feat), splits, encoding_dtype=jnp.float64)
+        np.testing.assert_allclose(exact[:, :4 // splits, :6 // splits] - feat[:, :4 // splits, :6 // splits],
+                                   np.broadcast_to(encoding_loops(4 // splits, 6 // splits, 4), (2, 4 // splits, 6 // splits, 8)),
+                                   atol=1e-12)
+    with pytest.raises(ValueError, match="divisible"):
+        add_position(jnp.zeros((1, 6, 6, 8)), 4)
