@@ -1,0 +1,232 @@
+"""Softmax matchers of EMatch (NHWC), one signature for all:
+``matcher(f0 (B, H, W, C), f1 (B, H, W, C), *, radius) -> (B, H, W, D)``.
+
+- ``global_2d`` (flow, the release's ``global_correlation_softmax``): ``corr = f0 . f1 / sqrt(C)``
+  over all pixel pairs, softmax over the target pixels, flow = expected target coordinate minus
+  own coordinate; D = 2. The ``(HW)^2`` matrix is built per chunk of query pixels when it is
+  large (``chunk_size``), and each chunk is recomputed in the backward pass, so memory stays
+  bounded in training too.
+- ``global_1d`` (stereo, ``global_correlation_softmax_stereo``): per row ``corr[x, x']``, pairs
+  with ``x' > x`` set to -1e9, softmax, ``d = x - sum p(x') x'``; D = 1 (positive disparity).
+  Chunked over rows when large.
+- ``local_2d`` (flow residual, ``local_correlation_softmax``): the ``(2r+1)^2`` window of integer
+  offsets, ordered ``(dy, dx)`` with dy outer as the release's ``generate_window_grid`` does,
+  candidates outside the image -1e9, softmax, residual = expected target coordinate minus own
+  coordinate; D = 2.
+- ``local_1d`` (stereo residual, ``local_correlation_softmax_stereo``): the ``1 x (2r+1)`` row
+  window, out-of-image candidates -1e9, residual disparity ``-(expected x - x)`` (positive =
+  leftward match); D = 1.
+
+The release samples the local windows with ``grid_sample`` at integer pixel positions; here they
+are integer shifts of a zero-padded ``f1`` (the same values, without interpolation round-off).
+Correlations of the local matchers are elementwise products summed over C; the global ones use
+``einsum`` with ``precision`` (default: JAX's default matmul precision, which may be TF32 on
+GPUs; pass ``jax.lax.Precision.HIGHEST`` or set ``jax.default_matmul_precision`` for parity).
+All functions are pure and usable inside ``jax.jit``, ``jax.grad`` and ``jax.checkpoint``.
+"""
+from __future__ import annotations
+
+import math
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+__all__ = ["global_2d", "global_1d", "local_2d", "local_1d", "MATCHERS", "get_matcher",
+           "AUTO_CHUNK_ELEMENTS"]
+
+# Score matrices with more elements than this (per batch element) are computed in chunks.
+AUTO_CHUNK_ELEMENTS = 1 << 25
+_MASKED = -1e9
+
+
+def _check(f0, f1, name):
+    if f0.ndim != 4 or f0.shape != f1.shape:
+        raise ValueError(f"{name}: need f0 and f1 of the same shape (B, H, W, C), got {f0.shape} and {f1.shape}")
+
+
+def _auto_chunk(n_queries: int, n_targets: int, chunk_size):
+    """Chunk length (None = no chunking) for ``n_queries`` rows of ``n_targets`` scores."""
+    if chunk_size is None:
+        if n_queries * n_targets <= AUTO_CHUNK_ELEMENTS:
+            return None
+        chunk_size = max(1, AUTO_CHUNK_ELEMENTS // (2 * n_targets))
+    chunk_size = int(chunk_size)
+    if chunk_size < 1:
+        raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
+    return None if chunk_size >= n_queries else chunk_size
+
+
+def _map_chunks(fn, queries, chunk: int):
+    """Apply ``fn`` to ``queries (B, N, ...)`` in chunks of ``chunk`` along axis 1 (last chunk
+    zero-padded and cropped), each chunk rematerialised in the backward pass; same as ``fn(queries)``
+    for a row-independent ``fn``."""
+    b, n = queries.shape[:2]
+    n_chunks = -(-n // chunk)
+    pad = n_chunks * chunk - n
+    if pad:
+        queries = jnp.pad(queries, [(0, 0), (0, pad)] + [(0, 0)] * (queries.ndim - 2))
+    xs = jnp.moveaxis(queries.reshape((b, n_chunks, chunk) + queries.shape[2:]), 1, 0)
+    ys = jax.lax.map(jax.checkpoint(fn), xs)                       # (n_chunks, B, chunk, ...)
+    ys = jnp.moveaxis(ys, 0, 1)
+    ys = ys.reshape((b, n_chunks * chunk) + ys.shape[3:])
+    return ys[:, :n]
+
+
+def global_2d(f0: jax.Array, f1: jax.Array, *, radius=None, chunk_size: int | None = None,
+              precision=None) -> jax.Array:
+    """Global 2-D softmax matching (flow).
+
+    Args:
+      f0, f1: ``(B, H, W, C)`` reference and target features.
+      radius: ignored (global).
+      chunk_size: query pixels per chunk; ``None`` chunks automatically only when the
+        ``(HW)^2`` score matrix exceeds ``AUTO_CHUNK_ELEMENTS``. Chunked == unchunked.
+      precision: ``einsum`` precision of the correlation and of the expectation.
+
+    Returns:
+      ``(B, H, W, 2)`` flow ``(u, v)`` in pixels.
+    """
+    _check(f0, f1, "global_2d")
+    b, h, w, c = f0.shape
+    n = h * w
+    dtype = f0.dtype
+    q = f0.reshape(b, n, c)
+    k = f1.reshape(b, n, c)
+    grid = jnp.stack(jnp.meshgrid(jnp.arange(w, dtype=dtype), jnp.arange(h, dtype=dtype),
+                                  indexing="xy"), axis=-1).reshape(n, 2)   # (HW, 2) as (x, y)
+    scale = jnp.asarray(math.sqrt(c), dtype)
+
+    def expected(qc):                                          # (B, m, C) -> (B, m, 2)
+        corr = jnp.einsum("bmc,bnc->bmn", qc, k, precision=precision) / scale
+        prob = jax.nn.softmax(corr, axis=-1)
+        return jnp.einsum("bmn,nd->bmd", prob, grid, precision=precision)
+
+    chunk = _auto_chunk(n, n, chunk_size)
+    corresp = expected(q) if chunk is None else _map_chunks(expected, q, chunk)
+    return corresp.reshape(b, h, w, 2) - grid.reshape(1, h, w, 2)
+
+
+def global_1d(f0: jax.Array, f1: jax.Array, *, radius=None, chunk_size: int | None = None,
+              precision=None) -> jax.Array:
+    """Global 1-D (per row) softmax matching (stereo, left = ``f0``, right = ``f1``).
+
+    Args:
+      f0, f1: ``(B, H, W, C)``.
+      radius: ignored (global).
+      chunk_size: rows per chunk; ``None`` chunks automatically only when the ``H * W * W``
+        score tensor exceeds ``AUTO_CHUNK_ELEMENTS``. Chunked == unchunked.
+      precision: ``einsum`` precision of the correlation.
+
+    Returns:
+      ``(B, H, W, 1)`` disparity ``>= 0`` (up to round-off) in pixels.
+    """
+    _check(f0, f1, "global_1d")
+    b, h, w, c = f0.shape
+    dtype = f0.dtype
+    xs = jnp.arange(w, dtype=dtype)
+    allowed = jnp.asarray(np.tril(np.ones((w, w), dtype=bool)))   # [x, x'] allowed iff x' <= x
+    scale = jnp.asarray(math.sqrt(c), dtype)
+
+    def rows(pair):                                              # (B, m, W, C) x2 -> (B, m, W)
+        r0, r1 = pair
+        corr = jnp.einsum("bhwc,bhvc->bhwv", r0, r1, precision=precision) / scale
+        corr = jnp.where(allowed, corr, jnp.asarray(_MASKED, dtype))
+        prob = jax.nn.softmax(corr, axis=-1)
+        return jnp.sum(prob * xs, axis=-1)
+
+    chunk = _auto_chunk(h, w * w, chunk_size)
+    if chunk is None:
+        corresp = rows((f0, f1))
+    else:
+        stacked = jnp.stack([f0, f1], axis=2)                    # (B, H, 2, W, C): chunk rows together
+        corresp = _map_chunks(lambda s: rows((s[:, :, 0], s[:, :, 1])), stacked, chunk)
+    return (xs - corresp)[..., None]
+
+
+def _window_correlation(f0, f1, offsets):
+    """``corr[..., k] = f0 . f1(p + offsets[k]) / sqrt(C)`` for static integer ``(dx, dy)`` offsets,
+    zeros where the shifted position is outside the image. Returns ``(B, H, W, K)``."""
+    b, h, w, c = f0.shape
+    rx = max(abs(int(dx)) for dx, _ in offsets)
+    ry = max(abs(int(dy)) for _, dy in offsets)
+    padded = jnp.pad(f1, ((0, 0), (ry, ry), (rx, rx), (0, 0)))
+    scale = jnp.asarray(math.sqrt(c), f0.dtype)
+    cols = [jnp.sum(f0 * padded[:, ry + dy:ry + dy + h, rx + dx:rx + dx + w, :], axis=-1)
+            for dx, dy in offsets]
+    return jnp.stack(cols, axis=-1) / scale
+
+
+def _local_softmax(f0, f1, offsets):
+    """Masked softmax over static integer offsets ``(K, 2)``; returns the expected target
+    coordinate minus own coordinate ``(B, H, W, 2)`` (the release's formula)."""
+    b, h, w, c = f0.shape
+    dtype = f0.dtype
+    offsets = np.asarray(offsets, dtype=np.int64)
+    ys, xs = np.meshgrid(np.arange(h), np.arange(w), indexing="ij")
+    tx = xs[..., None] + offsets[:, 0]                                   # (H, W, K)
+    ty = ys[..., None] + offsets[:, 1]
+    valid = jnp.asarray((tx >= 0) & (tx < w) & (ty >= 0) & (ty < h))
+    corr = _window_correlation(f0, f1, [tuple(o) for o in offsets])
+    corr = jnp.where(valid, corr, jnp.asarray(_MASKED, dtype))
+    prob = jax.nn.softmax(corr, axis=-1)                                 # (B, H, W, K)
+    target = jnp.stack([jnp.asarray(tx, dtype), jnp.asarray(ty, dtype)], axis=-1)  # (H, W, K, 2)
+    own = jnp.stack([jnp.asarray(xs, dtype), jnp.asarray(ys, dtype)], axis=-1)      # (H, W, 2)
+    return jnp.sum(prob[..., None] * target, axis=-2) - own
+
+
+def window_offsets_2d(radius: int) -> np.ndarray:
+    """The release's local window, ``((2r+1)^2, 2)`` integer ``(dx, dy)``, dy outer, dx inner."""
+    r = int(radius)
+    return np.array([(dx, dy) for dy in range(-r, r + 1) for dx in range(-r, r + 1)], dtype=np.int64)
+
+
+def local_2d(f0: jax.Array, f1: jax.Array, *, radius: int) -> jax.Array:
+    """Local 2-D softmax matching in a ``(2r+1)^2`` window (flow residual).
+
+    Args:
+      f0, f1: ``(B, H, W, C)`` (``f1`` already warped by the current flow).
+      radius: window radius ``r >= 1`` (4 in the release).
+
+    Returns:
+      ``(B, H, W, 2)`` residual flow in pixels.
+    """
+    _check(f0, f1, "local_2d")
+    if radius is None or int(radius) < 1:
+        raise ValueError(f"local_2d: radius must be >= 1, got {radius}")
+    return _local_softmax(f0, f1, window_offsets_2d(radius))
+
+
+def local_1d(f0: jax.Array, f1: jax.Array, *, radius: int) -> jax.Array:
+    """Local 1-D softmax matching in a ``1 x (2r+1)`` row window (stereo residual).
+
+    Args:
+      f0, f1: ``(B, H, W, C)`` (``f1`` already warped by ``(-d, 0)``).
+      radius: window radius ``r >= 1``.
+
+    Returns:
+      ``(B, H, W, 1)`` residual disparity ``-E[dx]`` (positive = leftward match).
+    """
+    _check(f0, f1, "local_1d")
+    if radius is None or int(radius) < 1:
+        raise ValueError(f"local_1d: radius must be >= 1, got {radius}")
+    r = int(radius)
+    offsets = np.array([(dx, 0) for dx in range(-r, r + 1)], dtype=np.int64)
+    return -_local_softmax(f0, f1, offsets)[..., :1]
+
+
+MATCHERS: dict[str, Callable[..., jax.Array]] = {
+    "global_2d": global_2d,
+    "global_1d": global_1d,
+    "local_2d": local_2d,
+    "local_1d": local_1d,
+}
+
+
+def get_matcher(name: str) -> Callable[..., jax.Array]:
+    """The matcher registered as ``name`` (one of ``MATCHERS``)."""
+    try:
+        return MATCHERS[name]
+    except KeyError:
+        raise ValueError(f"unknown matcher {name!r}; choose one of {sorted(MATCHERS)}") from None
