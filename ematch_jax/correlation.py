@@ -1,0 +1,156 @@
+"""The refinement's local correlation lookup, computed on the fly (NHWC).
+
+The release builds the all-pairs volume ``corr[p, q] = f0(p) . f1(q) / sqrt(C)`` (``CorrBlock``
+with one level) and samples, for every pixel ``p``, the ``(2r+1)^2`` points
+``coords(p) + (i - r, j - r)`` of its slice bilinearly (corner-aligned, zeros outside); channel
+``i*(2r+1) + j`` has the x offset ``i - r`` (outer) and the y offset ``j - r`` (inner).
+
+All taps of a pixel share one fractional part, so the lookup needs only the correlations with the
+``(2r+2)^2`` integer neighbours ``(floor(x) - r + a, floor(y) - r + b)``, combined with the 4
+bilinear weights, which is exactly how the release's bilinear sampling of the volume combines
+them. The ``(HW)^2`` volume is never built: memory is ``O(B H W (2r+2)^2)`` plus, depending on
+``method``, a bounded number of gathered feature maps.
+
+``all_pairs_correlation`` and ``lookup_from_volume`` are naive references (the release's
+algorithm, quadratic memory) for tests on tiny shapes only.
+"""
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+
+from ematch_jax.warp import bilinear_sample
+
+__all__ = ["local_correlation_lookup", "all_pairs_correlation", "lookup_from_volume", "METHODS"]
+
+METHODS = ("rows", "taps", "patch")
+
+
+def _integer_correlations(f0, f1, x0, y0, radius: int, method: str):
+    """``c[..., a, b] = f0(p) . f1(x0 - r + a, y0 - r + b) / sqrt(C)`` (0 outside the image).
+
+    ``f0, f1 (B, H, W, C)``, ``x0, y0 (B, H, W)`` integer-valued floats. Returns
+    ``(B, H, W, 2r+2, 2r+2)`` (a = x index, b = y index).
+    """
+    b, h, w, c = f1.shape
+    r = radius
+    n = 2 * r + 2
+    pad = n                                     # every clamped position of a window lands in zeros
+    fp = jnp.pad(f1, ((0, 0), (pad, pad), (pad, pad), (0, 0)))
+    hp, wp = h + 2 * pad, w + 2 * pad
+    # Clamp the window origin so that windows entirely outside stay entirely in the zero border.
+    ox = jnp.clip(x0, -(r + 2), w + r).astype(jnp.int32) - r + pad      # padded x of a = 0
+    oy = jnp.clip(y0, -(r + 2), h + r).astype(jnp.int32) - r + pad
+    scale = jnp.asarray(math.sqrt(c), f0.dtype)
+
+    if method == "patch":
+        # One gather of a (2r+2, 2r+2, C) patch per pixel (memory: 100 feature maps at r = 4
+        # unless XLA fuses the gather into the reduction).
+        def one(img, oyb, oxb):
+            starts = jnp.stack([oyb.reshape(-1), oxb.reshape(-1)], axis=-1)   # (HW, 2)
+            patches = jax.vmap(lambda s: jax.lax.dynamic_slice(img, (s[0], s[1], jnp.int32(0)), (n, n, c)))(starts)
+            return patches.reshape(h, w, n, n, c)                           # [y, x] patch order
+        patches = jax.vmap(one)(fp, oy, ox)                                  # (B, H, W, nb, na, C)
+        corr = jnp.sum(f0[:, :, :, None, None, :] * patches, axis=-1) / scale
+        return jnp.swapaxes(corr, -1, -2)                                    # (B, H, W, a, b)
+
+    flat = fp.reshape(b, hp * wp, c)
+    gather = jax.vmap(lambda im, i: im[i])
+    if method == "rows":
+        # One gather per x offset a: a column of 2r+2 rows (memory: 2r+2 feature maps).
+        dy = jnp.arange(n, dtype=jnp.int32)
+        cols = []
+        for a in range(n):
+            idx = (oy[..., None] + dy) * wp + (ox[..., None] + a)            # (B, H, W, nb)
+            taps = gather(flat, idx.reshape(b, -1)).reshape(b, h, w, n, c)
+            cols.append(jnp.sum(f0[:, :, :, None, :] * taps, axis=-1))
+        return jnp.stack(cols, axis=-2) / scale
+    if method == "taps":
+        # One gather per integer neighbour (memory: one feature map at a time).
+        out = []
+        for a in range(n):
+            row = []
+            for bb in range(n):
+                idx = (oy + bb) * wp + (ox + a)
+                tap = gather(flat, idx.reshape(b, -1)).reshape(b, h, w, c)
+                row.append(jnp.sum(f0 * tap, axis=-1))
+            out.append(jnp.stack(row, axis=-1))
+        return jnp.stack(out, axis=-2) / scale
+    raise ValueError(f"local_correlation_lookup: unknown method {method!r}; choose one of {METHODS}")
+
+
+def local_correlation_lookup(f0: jax.Array, f1: jax.Array, coords: jax.Array, radius: int = 4,
+                             *, method: str = "rows") -> jax.Array:
+    """Bilinear lookup of the all-pairs correlation around ``coords``, without building it.
+
+    Args:
+      f0: ``(B, H, W, C)`` reference feature.
+      f1: ``(B, H, W, C)`` target feature.
+      coords: ``(B, H, W, 2)`` pixel coordinates ``(x, y)`` into ``f1`` (``coords0 + flow``).
+      radius: ``r``; ``(2r+1)^2`` channels (81 for the release's r = 4).
+      method: ``'rows'`` (default: 2r+2 gathers of 2r+2 taps), ``'taps'`` ((2r+2)^2 gathers of one
+        tap) or ``'patch'`` (one patch gather); the same numbers, different speed and memory.
+
+    Returns:
+      ``(B, H, W, (2r+1)^2)``; channel ``i*(2r+1) + j`` is the volume ``f0 . f1 / sqrt(C)`` sampled
+      at ``(x + i - r, y + j - r)`` (bilinear, corner-aligned, zeros outside).
+    """
+    if f0.ndim != 4 or f0.shape != f1.shape:
+        raise ValueError(f"local_correlation_lookup: need f0 and f1 of the same shape (B, H, W, C), "
+                         f"got {f0.shape} and {f1.shape}")
+    if coords.shape != f0.shape[:3] + (2,):
+        raise ValueError(f"local_correlation_lookup: coords must be {f0.shape[:3] + (2,)}, got {coords.shape}")
+    r = int(radius)
+    if r < 0:
+        raise ValueError(f"local_correlation_lookup: radius must be >= 0, got {radius}")
+    coords = coords.astype(f0.dtype)
+    x = coords[..., 0]
+    y = coords[..., 1]
+    x0 = jnp.floor(x)
+    y0 = jnp.floor(y)
+    corr = _integer_correlations(f0, f1, jax.lax.stop_gradient(x0), jax.lax.stop_gradient(y0), r, method)
+    # grid_sample's weights for the sample at (x + i - r, y + j - r), the same for every (i, j).
+    x1 = x0 + 1
+    y1 = y0 + 1
+    w_nw = ((x1 - x) * (y1 - y))[..., None, None]
+    w_ne = ((x - x0) * (y1 - y))[..., None, None]
+    w_sw = ((x1 - x) * (y - y0))[..., None, None]
+    w_se = ((x - x0) * (y - y0))[..., None, None]
+    k = 2 * r + 1
+    out = (corr[..., :k, :k] * w_nw + corr[..., 1:, :k] * w_ne
+           + corr[..., :k, 1:] * w_sw + corr[..., 1:, 1:] * w_se)          # (B, H, W, i, j)
+    return out.reshape(out.shape[:3] + (k * k,))
+
+
+def all_pairs_correlation(f0: jax.Array, f1: jax.Array) -> jax.Array:
+    """Naive all-pairs volume ``f0(p) . f1(q) / sqrt(C)``, ``(B, H, W, C) x2 -> (B, H, W, H, W)``.
+
+    Quadratic memory: a reference for tests on tiny shapes only.
+    """
+    c = f0.shape[-1]
+    return jnp.einsum("bhwc,buvc->bhwuv", f0, f1,
+                      precision=jax.lax.Precision.HIGHEST) / jnp.asarray(math.sqrt(c), f0.dtype)
+
+
+def lookup_from_volume(volume: jax.Array, coords: jax.Array, radius: int = 4) -> jax.Array:
+    """The release's lookup in a precomputed volume (``CorrBlock`` with one level), reference only.
+
+    Args:
+      volume: ``(B, H, W, H2, W2)`` from ``all_pairs_correlation``.
+      coords: ``(B, H, W, 2)`` pixel ``(x, y)`` into the ``(H2, W2)`` target grid.
+      radius: ``r``.
+
+    Returns:
+      ``(B, H, W, (2r+1)^2)``, channel ``i*(2r+1) + j`` sampled at ``(x + i - r, y + j - r)``.
+    """
+    b, h, w, h2, w2 = volume.shape
+    r = int(radius)
+    k = 2 * r + 1
+    d = jnp.arange(-r, r + 1, dtype=volume.dtype)
+    di, dj = jnp.meshgrid(d, d, indexing="ij")                 # di: x offset (outer), dj: y offset
+    delta = jnp.stack([di, dj], axis=-1)                       # (k, k, 2) as (dx, dy)
+    pts = coords.reshape(b * h * w, 1, 1, 2).astype(volume.dtype) + delta[None]
+    sampled = bilinear_sample(volume.reshape(b * h * w, h2, w2, 1), pts)   # (BHW, k, k, 1)
+    return sampled.reshape(b, h, w, k * k)

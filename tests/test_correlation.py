@@ -1,0 +1,92 @@
+"""On-the-fly correlation lookup == sampling the all-pairs volume (the release's CorrBlock)."""
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax.test_util import check_grads
+
+from ematch_jax.correlation import METHODS, all_pairs_correlation, local_correlation_lookup, lookup_from_volume
+from ematch_jax.warp import bilinear_sample
+
+
+def inputs(b=2, h=4, w=5, c=3, seed=0, spread=7.0, special=True):
+    rng = np.random.default_rng(seed)
+    f0 = rng.normal(size=(b, h, w, c))
+    f1 = rng.normal(size=(b, h, w, c))
+    coords = rng.uniform(-spread, max(h, w) + spread, size=(b, h, w, 2))
+    if not special:                     # no kinks (integer coordinates) for finite differences
+        return f0, f1, coords
+    coords[0, 0, 0] = [2.0, 1.0]        # integer position
+    coords[0, 0, 1] = [w - 1, h - 1]    # last pixel
+    coords[0, 0, 2] = [-0.5, 3.25]      # straddles the left border
+    coords[0, 0, 3] = [1e4, -1e4]       # far outside: all zeros
+    return f0, f1, coords
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_lookup_equals_volume_lookup(method):
+    f0, f1, coords = inputs()
+    with jax.enable_x64(True):
+        a0, a1, c = jnp.asarray(f0), jnp.asarray(f1), jnp.asarray(coords)
+        out = local_correlation_lookup(a0, a1, c, 2, method=method)
+        chex.assert_shape(out, (2, 4, 5, 25))
+        chex.assert_type(out, jnp.float64)
+        ref = lookup_from_volume(all_pairs_correlation(a0, a1), c, 2)
+        np.testing.assert_allclose(out, ref, rtol=0, atol=1e-12)
+        np.testing.assert_array_equal(out[0, 0, 3], 0.0)
+
+
+def test_lookup_radius4_default_and_float32():
+    f0, f1, coords = inputs(b=1, h=3, w=4, c=5, seed=1)
+    with jax.enable_x64(True):
+        a0, a1, c = jnp.asarray(f0), jnp.asarray(f1), jnp.asarray(coords)
+        out = local_correlation_lookup(a0, a1, c)
+        chex.assert_shape(out, (1, 3, 4, 81))
+        np.testing.assert_allclose(out, lookup_from_volume(all_pairs_correlation(a0, a1), c, 4), atol=1e-12)
+    out32 = jax.jit(local_correlation_lookup)(jnp.asarray(f0, jnp.float32), jnp.asarray(f1, jnp.float32),
+                                              jnp.asarray(coords, jnp.float32))
+    chex.assert_type(out32, jnp.float32)
+    np.testing.assert_allclose(out32, out, atol=1e-4)
+
+
+def test_channel_order_and_linearity():
+    """Channel i*(2r+1)+j samples at (x + i - r, y + j - r): x offset outer, y inner (RAFT's order),
+    and the lookup is f0 . bilinear_sample(f1, coords + offset) / sqrt(C)."""
+    r, k = 2, 5
+    f0, f1, coords = inputs(b=1, h=6, w=7, c=4, seed=2, spread=2.0)
+    with jax.enable_x64(True):
+        out = np.asarray(local_correlation_lookup(jnp.asarray(f0), jnp.asarray(f1), jnp.asarray(coords), r))
+        # integer coordinates: plain dot products with the neighbours, by loops
+        x, y = 2, 1
+        for i in range(k):
+            for j in range(k):
+                xx, yy = x + i - r, y + j - r
+                want = f0[0, 0, 0] @ f1[0, yy, xx] / 2.0 if (0 <= xx < 7 and 0 <= yy < 6) else 0.0
+                np.testing.assert_allclose(out[0, 0, 0, i * k + j], want, atol=1e-12)
+        # every pixel: linearity in f1
+        for i in range(k):
+            for j in range(k):
+                pts = coords + np.array([i - r, j - r], float)
+                s = np.asarray(bilinear_sample(jnp.asarray(f1), jnp.asarray(pts)))
+                np.testing.assert_allclose(out[..., i * k + j], (f0 * s).sum(-1) / 2.0, atol=1e-12)
+
+
+def test_lookup_errors():
+    f = jnp.zeros((1, 2, 3, 4))
+    with pytest.raises(ValueError, match="coords"):
+        local_correlation_lookup(f, f, jnp.zeros((1, 2, 3, 1)))
+    with pytest.raises(ValueError, match="method"):
+        local_correlation_lookup(f, f, jnp.zeros((1, 2, 3, 2)), method="nope")
+
+
+def test_lookup_gradients():
+    f0, f1, coords = inputs(b=1, h=3, w=4, c=2, seed=3, spread=1.0, special=False)
+    with jax.enable_x64(True):
+        args = (jnp.asarray(f0), jnp.asarray(f1), jnp.asarray(coords))
+        fn = jax.jit(lambda a, b, c: local_correlation_lookup(a, b, c, 1))
+        check_grads(fn, args, order=1, modes=("fwd", "rev"))
+        ref = jax.jit(lambda a, b, c: lookup_from_volume(all_pairs_correlation(a, b), c, 1))
+        loss = lambda f: jax.jit(jax.grad(lambda *a: jnp.sum(jnp.cos(f(*a))), argnums=(0, 1, 2)))
+        for g, want in zip(loss(fn)(*args), loss(ref)(*args)):
+            np.testing.assert_allclose(g, want, atol=1e-12)
