@@ -1,0 +1,49 @@
+"""``ematch-jax synth OUT_DIR``: write synthetic DSEC-format stereo event sequences."""
+from __future__ import annotations
+
+import argparse
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("out_dir", metavar="OUT_DIR", help="folder to write (DSEC layout)")
+    parser.add_argument("--sequences", type=int, default=2, help="training sequences (default 2)")
+    parser.add_argument("--test-sequences", type=int, default=1, help="test sequences (default 1)")
+    parser.add_argument("--val-sequences", type=int, default=None,
+                        help="training sequences held out as validation in ematch_splits.json "
+                             "(default: a fifth, at least 1 when there are 2 or more)")
+    parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    parser.add_argument("--height", type=int, default=480, help="sensor height (default 480)")
+    parser.add_argument("--width", type=int, default=640, help="sensor width (default 640)")
+    parser.add_argument("--duration-s", type=float, default=2.0, help="seconds per sequence (default 2)")
+    parser.add_argument("--noise-rate", type=float, default=0.1,
+                        help="background-activity noise events per pixel per second (default 0.1)")
+    parser.add_argument("--refractory-us", type=float, default=100.0,
+                        help="per-pixel refractory period in microseconds (default 100)")
+    parser.add_argument("--contrast", type=float, default=0.2, help="mean log-intensity threshold (default 0.2)")
+    parser.add_argument("--distortion", type=float, default=0.005,
+                        help="radial distortion of the raw sensors, undone by rectify_map.h5 (0: identity)")
+    parser.add_argument("--render-hz", type=float, default=None,
+                        help="internal frame rate of the simulator (default: chosen from the scene's motion)")
+    parser.add_argument("--force", action="store_true",
+                        help="write even into a non-empty folder that is not a synthetic dataset")
+
+
+def run(args: argparse.Namespace) -> int:
+    import time
+
+    from ematch_jax.data.synth import write_dataset
+
+    start = time.perf_counter()
+    info = write_dataset(
+        args.out_dir, sequences=args.sequences, seed=args.seed, height=args.height, width=args.width,
+        duration_s=args.duration_s, test_sequences=args.test_sequences, val_sequences=args.val_sequences,
+        noise_rate_hz=args.noise_rate, refractory_us=args.refractory_us, contrast=args.contrast,
+        distortion=args.distortion, render_hz=args.render_hz, overwrite=args.force, progress=True,
+    )
+    for s in info["sequences"]:
+        print(f"{s['split']:5s} {s['name']}: {s['events']['left']} + {s['events']['right']} events, "
+              f"{s['flow_maps']} flow maps ({100 * s['flow_valid_fraction']:.0f}% valid), "
+              f"{s['disparity_maps']} disparity maps ({100 * s['disparity_valid_fraction']:.0f}% valid)")
+    print(f"wrote {args.out_dir} in {time.perf_counter() - start:.1f} s "
+          f"(validation: {', '.join(info['splits']['val']) or 'none'})")
+    return 0
