@@ -250,7 +250,7 @@ def build_model(cfg, params: dict, *, where: str = "parameters", dtype=None):
     graphdef, state = nnx.split(abstract)
     target = nnx.to_pure_dict(state)
     expected = flatten_params(target)
-    got = flatten_params(params)
+    got = flatten_params(_to_pure(params))
     msg = _mismatch_message(where, expected, got)
     if msg:
         raise CheckpointError(msg)
