@@ -154,6 +154,8 @@ def resample_image(img: np.ndarray, p: AugmentParams) -> np.ndarray:
     rows = sub[y0] + wy.reshape((-1, 1) + extra) * (sub[y1] - sub[y0]) if p.spatial else sub[y0]
     a, b = rows[:, x0 - lo], rows[:, x1 - lo]
     out = a + wx.reshape((1, -1) + extra) * (b - a) if p.spatial else a
+    if iny.all() and inx.all():
+        return out
     mask = (iny[:, None] & inx[None, :]).reshape(out.shape[:2] + extra)
     return np.where(mask, out, np.float32(0)).astype(np.float32, copy=False)
 
