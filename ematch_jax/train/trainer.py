@@ -1,0 +1,486 @@
+"""The training loop: ``train(config) -> summary`` (the CLI ``ematch-jax train`` calls it).
+
+One run lives in its workdir (layout in :mod:`ematch_jax.train.checkpointing`). Running the same
+command again resumes from the newest checkpoint: parameters, optimiser state, step and RNG are
+restored and the data continue at the same step (``Loader.batch(step)`` is a deterministic function
+of ``(seed, step)``), so a run killed at any moment and resumed reaches the same parameters at step
+``S`` as an uninterrupted one (bitwise on the same machine and device count). A changed setting that
+would alter the computation (model, optimiser, data, batch, ...; see ``recipes.RESUME_SAFE_FIELDS``
+for those that may change) is refused with a clear error.
+
+Modes: ``flow``, ``disparity``, ``unified`` (each step = one flow update then one disparity update,
+one shared optimiser, the learning-rate schedule advancing once per step as in the release).
+``init_from``: a model directory (``import-official`` output, ``export/last`` of another run)
+whose matching parameters initialise the model (the shared encoder, attention and upsampler, and any
+head present in both); heads missing there start fresh; the list goes to ``workdir/init_from.json``.
+"""
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from ematch_jax.errors import CheckpointError, DataError, UserFacingError
+from ematch_jax.train.recipes import TrainConfig, incompatible_changes
+
+CONFIG_FILE = "config.json"
+GT_KEY = {"flow": "flow", "disparity": "disparity"}
+SCORE_NAME = {"flow": "EPE", "disparity": "MAE"}
+
+
+# ---------------------------------------------------------------------------------------- setup
+def setup_compile_cache(path: str | None) -> str | None:
+    """Enable JAX's persistent compilation cache (``None``: ``$JAX_COMPILATION_CACHE_DIR`` or
+    ``~/.cache/ematch_jax/xla``; ``""``: off) so restarts and resumes skip recompiling."""
+    import jax
+
+    if path == "":
+        return None
+    path = path or os.environ.get("JAX_COMPILATION_CACHE_DIR") or str(Path.home() / ".cache" / "ematch_jax" / "xla")
+    try:
+        Path(path).mkdir(parents=True, exist_ok=True)
+        jax.config.update("jax_compilation_cache_dir", path)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+        jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    except (OSError, AttributeError):  # read-only home, or an option renamed in a newer JAX
+        return None
+    return path
+
+
+def _write_json_atomic(path: Path, doc: dict) -> None:
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp.write_text(json.dumps(doc, indent=2, sort_keys=True) + "\n")
+    os.replace(tmp, path)
+
+
+def check_or_write_config(workdir: Path, cfg: TrainConfig, model_cfg) -> bool:
+    """Write ``config.json``; on an existing one, refuse incompatible changes. Returns True if it existed."""
+    path = workdir / CONFIG_FILE
+    doc = {"train": cfg.to_dict(), "model": model_cfg.to_dict()}
+    if path.exists():
+        try:
+            saved = json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError) as e:
+            raise CheckpointError(f"{path}: unreadable ({e}); remove it or use a new --workdir") from None
+        diffs = incompatible_changes(saved.get("train", {}), doc["train"])
+        if saved.get("model") != doc["model"]:
+            diffs.append("model config: " + ", ".join(
+                f"{k}: {saved.get('model', {}).get(k)!r} -> {v!r}" for k, v in doc["model"].items()
+                if saved.get("model", {}).get(k) != v))
+        if diffs:
+            raise CheckpointError(
+                f"{path}: this workdir holds a run with different settings; resuming would not continue it. "
+                "Changed: " + "; ".join(diffs) + ". Use a new --workdir, or rerun with the original settings."
+            )
+        merged = {**saved, "train": doc["train"]}  # safe fields (intervals, paths) take their new values
+        _write_json_atomic(path, merged)
+        return True
+    _write_json_atomic(path, doc)
+    return False
+
+
+def init_model(model_cfg, seed: int):
+    """``(graphdef, params)`` of a fresh ``EMatch(model_cfg)``, the initialisers run under ``jax.jit``."""
+    import jax
+    from flax import nnx
+
+    from ematch_jax.model import EMatch
+
+    graphdef, _ = nnx.split(nnx.eval_shape(lambda: EMatch(model_cfg, rngs=nnx.Rngs(seed))))
+    params = jax.jit(lambda: nnx.split(EMatch(model_cfg, rngs=nnx.Rngs(seed)))[1])()
+    return graphdef, params
+
+
+def restore_from_model_dir(params, source_dir, tasks) -> tuple[Any, dict]:
+    """Copy every parameter of the model directory ``source_dir`` whose path and shape match into
+    ``params`` (an ``nnx.State``). Shared (non-head) parameters must all match; heads of ``tasks``
+    absent in the source stay fresh. Returns ``(params, report)``."""
+    import jax.numpy as jnp
+    from flax import nnx
+
+    from ematch_jax.checkpoint import flatten_params, load_params, read_config
+    from ematch_jax.train.step import TASKS, task_head_pattern
+
+    src_cfg, _ = read_config(source_dir)
+    source = flatten_params(load_params(source_dir))
+    pure = nnx.to_pure_dict(params)
+    heads = [task_head_pattern(t) for t in TASKS]
+    restored, fresh, bad_shared = [], [], []
+
+    def walk(tree, prefix):
+        out = {}
+        for k, v in tree.items():
+            path = f"{prefix}{k}"
+            if isinstance(v, dict):
+                out[k] = walk(v, path + "/")
+                continue
+            src = source.get(path)
+            if src is not None and tuple(np.shape(src)) == tuple(v.shape):
+                out[k] = jnp.asarray(src, dtype=v.dtype)
+                restored.append(path)
+            else:
+                out[k] = v
+                fresh.append(path)
+                if not any(h.search(path) for h in heads):
+                    bad_shared.append(f"{path} {'missing' if src is None else f'shape {tuple(np.shape(src))} vs {tuple(v.shape)}'}")
+        return out
+
+    new = walk(pure, "")
+    if bad_shared or not restored:
+        raise CheckpointError(
+            f"{source_dir}: cannot initialise from it: shared parameters do not match this model "
+            f"({len(bad_shared)} of them, e.g. {', '.join(bad_shared[:4])}); is it the same model size (preset)?"
+        )
+    nnx.replace_by_pure_dict(params, new)
+
+    def groups(paths):
+        out: dict[str, int] = {}
+        for p in paths:
+            top = p.split("/")[0]
+            out[top] = out.get(top, 0) + 1
+        return out
+
+    report = {
+        "source": str(Path(source_dir).absolute()),
+        "source_tasks": list(src_cfg.tasks),
+        "source_compat": src_cfg.compat,
+        "restored": groups(restored),
+        "fresh": groups(fresh),
+        "restored_tensors": len(restored),
+        "fresh_tensors": len(fresh),
+        "unused_source_tensors": sorted(set(source) - set(restored))[:50],
+    }
+    return params, report
+
+
+def _host(tree):
+    """Device arrays -> NumPy on the host (gathers across processes when needed)."""
+    import jax
+
+    if jax.process_count() == 1:
+        return jax.device_get(tree)
+    from jax.experimental import multihost_utils
+
+    return jax.tree.map(lambda x: np.asarray(multihost_utils.process_allgather(x, tiled=True)), tree)
+
+
+# ------------------------------------------------------------------------------------------ data
+def default_data(cfg: TrainConfig, task: str, split: str):
+    """The DSEC-format dataset of ``task`` and ``split`` under ``cfg.data``."""
+    from ematch_jax.data.dsec import DSECDisparity, DSECFlow
+
+    if not cfg.data:
+        raise DataError("no training data given (--data DIR, a DSEC-format folder; `ematch-jax synth` writes one)")
+    if not Path(cfg.data).is_dir():
+        raise DataError(f"{cfg.data}: no such data folder")
+    cls = DSECFlow if task == "flow" else DSECDisparity
+    return cls(cfg.data, split, bins=cfg.bins, cache_dir=cfg.cache_dir)
+
+
+def make_loader(dataset, cfg: TrainConfig, task: str, batch_size: int, seed: int):
+    """``Loader`` over ``dataset`` (an object that already has ``iterate`` and ``batch`` is used as is)."""
+    if hasattr(dataset, "iterate") and hasattr(dataset, "batch"):
+        return dataset
+    from ematch_jax.data.loader import Loader
+
+    return Loader(dataset, batch_size=batch_size, task=task, crop_size=cfg.crop, augment=cfg.augment, seed=seed,
+                  shuffle=True, prefetch=cfg.prefetch)
+
+
+def _batch_arrays(batch: dict, task: str) -> dict:
+    missing = [k for k in ("v0", "v1", "valid", GT_KEY[task]) if k not in batch]
+    if missing:
+        raise DataError(f"training batch of {task} lacks {missing} (has {sorted(batch)})")
+    return {
+        "v0": np.asarray(batch["v0"], np.float32),
+        "v1": np.asarray(batch["v1"], np.float32),
+        "valid": np.asarray(batch["valid"]).astype(bool),
+        task: np.asarray(batch[GT_KEY[task]], np.float32),
+    }
+
+
+# ------------------------------------------------------------------------------------ validation
+def make_validator(graphdef, model_cfg, apply_fn=None):
+    """``validate(params, dataset, task, max_samples) -> summary`` (full-resolution eval, padded to the stride)."""
+    import jax
+
+    if apply_fn is None:
+        from ematch_jax.model import forward as apply_fn  # noqa: N813
+    from ematch_jax.inference import pad_to_multiple
+
+    fns = {t: jax.jit(lambda p, a, b, t=t: apply_fn(graphdef, p, a, b, task=t, train=False)) for t in ("flow", "disparity")}
+    stride = getattr(model_cfg, "stride", 32)
+
+    def validate(params, dataset, task, max_samples):
+        from ematch_jax.evaluation import evaluate
+
+        def predict(v0, v1):
+            a, (h, w) = pad_to_multiple(np.asarray(v0, np.float32), stride)
+            b, _ = pad_to_multiple(np.asarray(v1, np.float32), stride)
+            return np.asarray(fns[task](params, a, b))[:, :h, :w]
+
+        return evaluate(predict, dataset, task, max_samples=max_samples, progress=False)
+
+    return validate
+
+
+# ---------------------------------------------------------------------------------------- the loop
+def train(
+    config: TrainConfig | dict,
+    *,
+    data_fn: Callable[[TrainConfig, str, str], Any] | None = None,
+    apply_fn: Callable | None = None,
+    stop_after: int | None = None,
+) -> dict:
+    """Train (or resume) the run described by ``config``; returns a summary dict.
+
+    ``data_fn(cfg, task, split)`` returns a dataset (default: ``DSECFlow``/``DSECDisparity`` under
+    ``cfg.data``); ``apply_fn`` replaces ``ematch_jax.model.forward`` (tests); ``stop_after`` ends the
+    process's work after that many steps of this call without it counting as the end of training (tests).
+
+    Summary: ``workdir``, ``mode``, ``steps``, ``start_step``, ``final`` (last logged train metrics),
+    ``val`` (last validation), ``best`` (score, step), ``exports`` (paths), ``seconds``,
+    ``samples_per_second``, ``init_from`` (report) and ``resumed``.
+    """
+    cfg = config if isinstance(config, TrainConfig) else TrainConfig.from_dict(config)
+    if not cfg.workdir:
+        raise UserFacingError("no --workdir given")
+    from ematch_jax.train.sharding import maybe_initialize_distributed
+
+    maybe_initialize_distributed(cfg.multihost)
+    setup_compile_cache(cfg.compile_cache)
+
+    import jax
+    from flax import nnx
+
+    from ematch_jax.train import sharding as sh
+    from ematch_jax.train.checkpointing import TrainCheckpoints, export_model
+    from ematch_jax.train.logging import MetricsLog
+    from ematch_jax.train.optim import make_optimizer, onecycle_schedule
+    from ematch_jax.train.state import TrainState
+    from ematch_jax.train.step import jit_train_step, make_train_step
+
+    main = sh.is_main_process()
+    workdir = Path(cfg.workdir).absolute()
+    workdir.mkdir(parents=True, exist_ok=True)
+    try:
+        model_cfg = cfg.model_config()
+    except (TypeError, ValueError) as e:
+        raise UserFacingError(f"model settings: {e}") from None
+    missing_heads = [t for t in cfg.tasks if t not in model_cfg.tasks]
+    if missing_heads:
+        raise UserFacingError(f"model.tasks={list(model_cfg.tasks)} lacks the trained task(s) {missing_heads}")
+    existed = check_or_write_config(workdir, cfg, model_cfg) if main else True
+    data_fn = data_fn or default_data
+
+    # ---- model, optimiser, state
+    t_setup = time.perf_counter()
+    graphdef, params = init_model(model_cfg, cfg.seed)
+    schedule = onecycle_schedule(
+        cfg.schedule_total, cfg.lr, pct_start=cfg.pct_start, div_factor=cfg.div_factor,
+        final_div_factor=cfg.final_div_factor, updates_per_step=len(cfg.tasks),
+    )
+    tx = make_optimizer(schedule, weight_decay=cfg.weight_decay, grad_clip=cfg.grad_clip)
+    mesh = sh.make_mesh(cfg.num_devices)
+    local_bs = sh.local_batch_size(cfg.batch_size, mesh)
+    ckpts = TrainCheckpoints(workdir, keep_last=cfg.keep_last)
+    log = MetricsLog(workdir, tensorboard=cfg.tensorboard, enabled=main)
+
+    state = TrainState.create(params, tx, cfg.seed)
+    step_fn = make_train_step(graphdef, tx, updates=cfg.tasks, losses={"flow": cfg.loss_flow, "disparity": cfg.loss_disparity},
+                              gamma=cfg.gamma, max_value=cfg.max_value, apply_fn=apply_fn, schedule=schedule)
+    jitted, state_sh = jit_train_step(step_fn, mesh, state, rule=cfg.sharding)
+    state = jax.device_put(state, state_sh)
+
+    restored = ckpts.restore_latest(state)
+    init_report = None
+    meta: dict = {}
+    if restored is not None:
+        state, meta = restored
+        start = int(state.step)
+        _say(main, f"resuming {workdir} at step {start}")
+        log.truncate_after(start)
+        log.write(start, "event", {"resumed_from": start})
+    else:
+        start = 0
+        if cfg.init_from:
+            p, init_report = restore_from_model_dir(jax.device_get(state.params), cfg.init_from, cfg.tasks)
+            state = TrainState.create(p, tx, cfg.seed)
+            state = jax.device_put(state, state_sh)
+            if main:
+                _write_json_atomic(workdir / "init_from.json", init_report)
+                _say(main, f"initialised from {cfg.init_from}: restored {init_report['restored_tensors']} tensors "
+                           f"({', '.join(f'{k} {v}' for k, v in init_report['restored'].items())}); fresh "
+                           f"{init_report['fresh_tensors']} ({', '.join(f'{k} {v}' for k, v in init_report['fresh'].items()) or 'none'})")
+                if init_report["source_compat"] != model_cfg.compat:
+                    _say(main, f"note: the source was built with compat={init_report['source_compat']!r}, this model uses "
+                               f"{model_cfg.compat!r} (--set model.compat=... to change)")
+        elif existed and main:
+            log.truncate_after(0)
+    best_score = meta.get("best_score")
+    best_step = meta.get("best_step")
+
+    # ---- data
+    loaders, val_sets = {}, {}
+    for i, task in enumerate(cfg.tasks):
+        ds = data_fn(cfg, task, "train")
+        if hasattr(ds, "__len__") and len(ds) == 0:
+            raise DataError(f"{cfg.data}: no {task} training samples")
+        seed = cfg.seed + 7919 * i + 104729 * jax.process_index()
+        loaders[task] = make_loader(ds, cfg, task, local_bs, seed)
+        if cfg.val_every > 0:
+            try:
+                val_sets[task] = data_fn(cfg, task, "val")
+            except DataError as e:
+                _say(main, f"no {task} validation ({e}); validation skipped")
+    validator = make_validator(graphdef, model_cfg, apply_fn) if val_sets else None
+
+    def run_validation(step):
+        nonlocal best_score, best_step
+        host_params = _host(state.params)
+        rec, score = {}, 0.0
+        for task, ds in val_sets.items():
+            summary = validator(host_params, ds, task, cfg.val_max_samples)
+            pooled = summary["overall"]["pooled"]
+            for k, v in pooled.items():
+                rec[f"{task}/{k}"] = v
+            rec[f"{task}/per_frame_{SCORE_NAME[task]}"] = summary["overall"]["per_frame"][SCORE_NAME[task]]
+            s = pooled[SCORE_NAME[task]]
+            score += float("inf") if s is None else float(s)
+        rec["score"] = score
+        improved = best_score is None or score < best_score
+        if improved:
+            best_score, best_step = score, step
+        rec["best_score"], rec["best_step"] = best_score, best_step
+        log.write(step, "val", rec)
+        return rec, improved, host_params
+
+    # ---- loop
+    from tqdm import tqdm
+
+    bar = tqdm(total=cfg.steps, initial=start, desc=f"train {cfg.mode}", unit="step", dynamic_ncols=True,
+               disable=not (cfg.progress and main), file=sys.stderr)
+    iters = {t: loaders[t].iterate(start_step=start) for t in cfg.tasks}
+    base_key = jax.random.PRNGKey(cfg.seed + 1)
+    fold = jax.jit(jax.random.fold_in)
+
+    def rng_for(s):
+        return fold(base_key, s)
+
+    window: list = []
+    t_window = time.perf_counter()
+    last_train: dict = {}
+    last_val: dict = {}
+    skipped = 0
+    t_loop = time.perf_counter()
+    samples_done = 0
+    exports = {}
+    step = start
+    setup_s = time.perf_counter() - t_setup
+    try:
+        while step < cfg.steps and (stop_after is None or step - start < stop_after):
+            host = {}
+            for t in cfg.tasks:
+                s_t, b = next(iters[t])
+                if s_t != step:
+                    raise RuntimeError(f"loader of {t} yielded step {s_t}, expected {step}")
+                host[t] = _batch_arrays(b, t)
+            batch = sh.put_batch(host[cfg.tasks[0]], mesh) if len(cfg.tasks) == 1 else {
+                t: sh.put_batch(host[t], mesh) for t in cfg.tasks}
+            state, metrics = jitted(state, batch, rng_for(step))
+            window.append(metrics)
+            step += 1
+            samples_done += cfg.batch_size * len(cfg.tasks)
+            bar.update(1)
+            if step % cfg.log_every == 0 or step == cfg.steps:
+                vals = jax.device_get(window)
+                mean = {k: float(np.mean([w[k] for w in vals])) for k in vals[0]}
+                dt = time.perf_counter() - t_window
+                mean["samples_per_s"] = len(vals) * cfg.batch_size * len(cfg.tasks) / max(dt, 1e-9)
+                skipped += int(sum(sum(w[k] for k in w if k.endswith("/skipped")) for w in vals))
+                mean["skipped_total"] = skipped
+                log.write(step, "train", mean)
+                last_train = mean
+                post = {"loss": f"{mean[cfg.tasks[0] + '/loss']:.3f}", "epe": f"{mean[cfg.tasks[0] + '/epe']:.3f}"}
+                if len(cfg.tasks) > 1:
+                    post["d_epe"] = f"{mean['disparity/epe']:.3f}"
+                post["sps"] = f"{mean['samples_per_s']:.1f}"
+                bar.set_postfix(post)
+                window, t_window = [], time.perf_counter()
+            validated = improved = False
+            if validator is not None and (step % cfg.val_every == 0 or step == cfg.steps):
+                last_val, improved, host_params = run_validation(step)
+                validated = True
+                if main:
+                    exports["last"] = str(export_model(workdir, "last", model_cfg, host_params, _export_meta(cfg, step, last_val)))
+                    if improved:
+                        exports["best"] = str(export_model(workdir, "best", model_cfg, host_params, _export_meta(cfg, step, last_val)))
+            if step % cfg.ckpt_every == 0 or step == cfg.steps or improved:
+                meta = {"step": step, "best_score": best_score, "best_step": best_step, "mode": cfg.mode}
+                ckpts.save(step, state, meta, best=improved)
+            del validated
+    finally:
+        bar.close()
+        for it in iters.values():
+            close = getattr(it, "close", None)
+            if close:
+                close()
+        for ld in loaders.values():
+            close = getattr(ld, "close", None)
+            if close:
+                close()
+    ckpts.close()
+    elapsed = time.perf_counter() - t_loop
+    if step >= cfg.steps and main:
+        host_params = _host(state.params)
+        exports["last"] = str(export_model(workdir, "last", model_cfg, host_params, _export_meta(cfg, step, last_val)))
+        if "best" not in exports and not val_sets:
+            pass
+    log.close()
+    best_dir = workdir / "export" / "best"
+    summary = {
+        "workdir": str(workdir),
+        "mode": cfg.mode,
+        "steps": step,
+        "start_step": start,
+        "resumed": restored is not None,
+        "final": last_train,
+        "val": last_val,
+        "best": {"score": best_score, "step": best_step},
+        "exports": {**({"best": str(best_dir)} if best_dir.exists() else {}), **exports},
+        "seconds": elapsed,
+        "setup_seconds": setup_s,
+        "samples_per_second": samples_done / max(elapsed, 1e-9),
+        "init_from": init_report,
+        "skipped_updates": skipped,
+    }
+    if main:
+        _write_json_atomic(workdir / "summary.json", _jsonable(summary))
+    return summary
+
+
+def _export_meta(cfg: TrainConfig, step: int, val: dict) -> dict:
+    return {"source": "ematch-jax train", "step": step, "mode": cfg.mode, "recipe": cfg.recipe,
+            "workdir": str(Path(cfg.workdir).absolute()), "val": val}
+
+
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {k: _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, (np.floating, np.integer)):
+        return x.item()
+    if isinstance(x, float) and not np.isfinite(x):
+        return str(x)
+    return x
+
+
+def _say(main: bool, msg: str) -> None:
+    if main:
+        print(msg, file=sys.stderr, flush=True)
