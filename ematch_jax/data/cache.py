@@ -1,0 +1,188 @@
+"""On-disk voxel cache: every sample's two voxel grids (and its ground truth), precomputed.
+
+Layout::
+
+    CACHE/<task>/cache.json                        {"format", "task", "bins", "dt_us", "dtype"}
+    CACHE/<task>/<train|test>/<seq>/NNNNNN.npy     (2, H, W, bins) v0 and v1, float32 or float16
+    CACHE/<task>/<train|test>/<seq>/NNNNNN.gt.npy  flow (H, W, 3) float32 [u, v, valid] or
+                                                   disparity (H, W) float32 (0 = invalid)
+
+``NNNNNN`` is the sample's row in its sequence (``item["index"]``); ``train`` holds the training
+folders' samples (splits ``train`` and ``val``), ``test`` the test folders'. One plain ``.npy`` per
+sample: a single contiguous read, no decompression (``np.load``), and trivially atomic (written to
+a temporary name, then ``os.replace``), so an interrupted ``cache-voxels`` resumes where it stopped
+(a sample is done when its ``NNNNNN.npy`` exists; the ground truth is written first).
+
+Exactness: ``float32`` (default) stores exactly the voxels the reader computes; ``float16`` halves
+the size (DSEC 480x640x15: 18 MB instead of 37 MB a sample) at a relative error of at most 2**-11
+(|v| < 65504; standardised voxels are far smaller). Ground truth is stored exactly (float32 holds
+every 16-bit PNG code / 128 or / 256). A cache built with other ``bins`` / ``dt_us`` / ``dtype``
+is invalid: readers refuse it, the builder deletes it and starts again.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from pathlib import Path
+
+import numpy as np
+
+from ematch_jax.errors import DataError
+
+__all__ = ["VoxelCache", "build_cache", "CACHE_FORMAT"]
+
+CACHE_FORMAT = 1
+_DTYPES = ("float32", "float16")
+
+
+def _atomic_save(path: Path, arr: np.ndarray) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    with open(tmp, "wb") as f:
+        np.save(f, arr, allow_pickle=False)
+    os.replace(tmp, path)
+
+
+class VoxelCache:
+    """One task's cache folder. Use :meth:`open` to read (checks the header), :meth:`create` to write."""
+
+    def __init__(self, root, task: str, header: dict):
+        self.base = Path(root)
+        self.task = task
+        self.root = self.base / task
+        self.header = header
+        self.bins = int(header["bins"])
+        self.dt_us = int(header["dt_us"])
+        self.dtype = str(header["dtype"])
+
+    @staticmethod
+    def _header(task, bins, dt_us, dtype) -> dict:
+        return {"format": CACHE_FORMAT, "task": task, "bins": int(bins), "dt_us": int(dt_us), "dtype": str(dtype)}
+
+    @staticmethod
+    def _read_header(path: Path) -> dict | None:
+        if not path.is_file():
+            return None
+        try:
+            doc = json.loads(path.read_text())
+            if not isinstance(doc, dict):
+                raise ValueError("not an object")
+            return doc
+        except (ValueError, UnicodeDecodeError) as e:
+            raise DataError(f"{path}: unreadable cache header ({e})") from None
+
+    @classmethod
+    def open(cls, cache_dir, task: str, *, bins: int, dt_us: int) -> "VoxelCache":
+        """Reader: the cache of ``task`` under ``cache_dir``, which must match ``bins`` and ``dt_us``."""
+        hpath = Path(cache_dir) / task / "cache.json"
+        doc = cls._read_header(hpath)
+        if doc is None:
+            raise DataError(f"{hpath}: no {task} voxel cache here (build it with: ematch-jax cache-voxels "
+                            f"--data DIR --task {task} --out {cache_dir})")
+        want = {"format": CACHE_FORMAT, "task": task, "bins": int(bins), "dt_us": int(dt_us)}
+        diff = {k: (doc.get(k), v) for k, v in want.items() if doc.get(k) != v}
+        if diff:
+            built = ", ".join(f"{k}={a!r}" for k, (a, _) in diff.items())
+            asked = ", ".join(f"{k}={b!r}" for k, (_, b) in diff.items())
+            raise DataError(f"{hpath}: cache was built with {built} but {asked} is asked for; "
+                            f"rebuild it with ematch-jax cache-voxels")
+        if doc.get("dtype") not in _DTYPES:
+            raise DataError(f"{hpath}: unknown cache dtype {doc.get('dtype')!r}")
+        return cls(cache_dir, task, doc)
+
+    @classmethod
+    def create(cls, cache_dir, task: str, *, bins: int, dt_us: int, dtype: str = "float32") -> "VoxelCache":
+        """Writer: reuse a matching cache (resume), or wipe one built with other settings."""
+        if dtype not in _DTYPES:
+            raise ValueError(f"dtype must be one of {_DTYPES}, got {dtype!r}")
+        root = Path(cache_dir) / task
+        hpath = root / "cache.json"
+        want = cls._header(task, bins, dt_us, dtype)
+        try:
+            doc = cls._read_header(hpath)
+        except DataError:
+            doc = {}
+        if doc != want:
+            if root.exists():  # stale: other bins / dt / dtype, or no header
+                for sub in ("train", "test"):
+                    if (root / sub).is_dir():
+                        shutil.rmtree(root / sub)
+            root.mkdir(parents=True, exist_ok=True)
+            tmp = root / f".cache.json.tmp{os.getpid()}"
+            tmp.write_text(json.dumps(want, indent=2) + "\n")
+            os.replace(tmp, hpath)
+        return cls(cache_dir, task, want)
+
+    # -- samples ---------------------------------------------------------------------------------
+    def path(self, split: str, seq: str, row: int) -> Path:
+        return self.root / split / seq / f"{int(row):06d}.npy"
+
+    def gt_path(self, split: str, seq: str, row: int) -> Path:
+        return self.root / split / seq / f"{int(row):06d}.gt.npy"
+
+    def has(self, split: str, seq: str, row: int) -> bool:
+        return self.path(split, seq, row).is_file()
+
+    def save(self, split: str, seq: str, row: int, v0: np.ndarray, v1: np.ndarray, gt: dict | None = None) -> None:
+        """Store one sample (ground truth first, then the voxels: the voxel file marks it done)."""
+        if gt:
+            if self.task == "flow":
+                g = np.concatenate([np.asarray(gt["flow"], np.float32),
+                                    np.asarray(gt["valid"], np.float32)[..., None]], axis=-1)
+            else:
+                g = np.asarray(gt["disparity"], np.float32)
+            _atomic_save(self.gt_path(split, seq, row), g)
+        v = np.stack([np.asarray(v0), np.asarray(v1)]).astype(self.dtype)
+        _atomic_save(self.path(split, seq, row), v)
+
+    def load(self, split: str, seq: str, row: int) -> dict | None:
+        """``{"v0", "v1"}`` float32 (plus ``flow``/``disparity`` and ``valid`` when cached), or None."""
+        p = self.path(split, seq, row)
+        if not p.is_file():
+            return None
+        v = self._load(p)
+        if v.ndim != 4 or v.shape[0] != 2 or v.shape[-1] != self.bins:
+            raise DataError(f"{p}: cached voxels have shape {v.shape}, expected (2, H, W, {self.bins})")
+        out = {"v0": v[0].astype(np.float32), "v1": v[1].astype(np.float32)}
+        g = self.gt_path(split, seq, row)
+        if g.is_file():
+            a = self._load(g)
+            if self.task == "flow":
+                out["flow"], out["valid"] = np.ascontiguousarray(a[..., :2]), a[..., 2] == 1
+            else:
+                out["disparity"], out["valid"] = a, a > 0
+        return out
+
+    @staticmethod
+    def _load(p: Path) -> np.ndarray:
+        try:
+            return np.load(p, allow_pickle=False)
+        except (OSError, ValueError, EOFError) as e:
+            raise DataError(f"{p}: corrupt cache file ({e}); delete it and run cache-voxels again") from None
+
+
+def build_cache(dataset, out, *, dtype: str = "float32", progress: bool = True, log=print) -> dict:
+    """Write every sample of ``dataset`` (a ``DSECFlow`` / ``DSECDisparity``) into the cache ``out``.
+
+    Resumable: samples already cached are skipped. Returns counts ``{"written", "skipped", "total"}``.
+    """
+    cache = VoxelCache.create(out, dataset.task, bins=dataset.bins, dt_us=dataset.dt_us, dtype=dtype)
+    split = dataset.cache_split
+    todo = [i for i in range(len(dataset))
+            if not cache.has(split, dataset.sequence_of(i), int(dataset.metadata(i)["index"]))]
+    it = todo
+    if progress:
+        from tqdm import tqdm
+
+        it = tqdm(todo, desc=f"cache {dataset.task} {dataset.split}", unit="sample")
+    for i in it:
+        meta = dataset.metadata(i)
+        v0, v1 = dataset.voxels(i)
+        gt = dataset.ground_truth(i)
+        cache.save(split, str(meta["sequence"]), int(meta["index"]), v0, v1, gt)
+    stats = {"written": len(todo), "skipped": len(dataset) - len(todo), "total": len(dataset)}
+    if log:
+        log(f"cache-voxels: {dataset.task} {dataset.split}: {stats['written']} written, {stats['skipped']} already "
+            f"there, {stats['total']} samples -> {cache.root}")
+    return stats
