@@ -1,0 +1,216 @@
+"""Benchmark EMatch inference and relate it to this machine's matmul speed; prints JSON.
+
+For each task: compile the inference forward of the paper model (batch 1, ``--height`` x
+``--width``, random but well-scaled parameters; or ``--checkpoint DIR``), run it ``--repeats``
+times and take the median; read the FLOPs of the compiled computation from XLA's cost analysis;
+measure the fp32 matmul FLOP/s of this machine in the same process (a large jitted ``jnp.dot``,
+median); report achieved FLOP/s, the "FLOPs / peak" time and the ratio of the two, the
+compile time, and memory (XLA's ``memory_analysis`` of the executable and the process's peak RSS).
+
+    python experiments/bench_model.py                    # full size (480x640), both tasks
+    python experiments/bench_model.py --quick            # small smoke run (64x96, 2 repeats)
+
+Target of issue 3: inference within 1.4x of FLOPs / peak (about 7 s at 480x640 on 2 CPU cores).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import statistics
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+
+def random_params(cfg, seed: int = 0) -> dict:
+    """Parameters of ``EMatch(cfg)`` drawn without running its initialisers (shapes from
+    ``nnx.eval_shape``): kernels ~ N(0, 1/fan_in), LayerNorm scales 1, biases ~ N(0, 0.01^2)."""
+    import numpy as np
+    from flax import nnx
+
+    from ematch_jax.model import EMatch
+
+    target = nnx.to_pure_dict(nnx.state(nnx.eval_shape(lambda: EMatch(cfg, rngs=nnx.Rngs(0)))))
+    rng = np.random.default_rng(seed)
+
+    def fill(tree):
+        out = {}
+        for k, v in tree.items():
+            if isinstance(v, dict):
+                out[k] = fill(v)
+            elif str(k) == "scale":
+                out[k] = np.ones(v.shape, np.float32)
+            elif str(k) == "bias" or len(v.shape) < 2:
+                out[k] = (0.01 * rng.standard_normal(v.shape)).astype(np.float32)
+            else:
+                out[k] = (rng.standard_normal(v.shape) / np.sqrt(np.prod(v.shape[:-1]))).astype(np.float32)
+        return out
+
+    return fill(target)
+
+
+def _median_time(fn, repeats: int) -> tuple[float, list[float]]:
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times), times
+
+
+def _cost(compiled) -> dict:
+    try:
+        ca = compiled.cost_analysis()
+    except Exception as e:  # noqa: BLE001 - report, don't die
+        return {"error": repr(e)}
+    if isinstance(ca, (list, tuple)):
+        ca = ca[0] if ca else {}
+    ca = dict(ca or {})
+    return {k: float(ca[k]) for k in ("flops", "transcendentals", "bytes accessed") if k in ca}
+
+
+def _memory(compiled) -> dict:
+    try:
+        ma = compiled.memory_analysis()
+    except Exception as e:  # noqa: BLE001
+        return {"error": repr(e)}
+    if ma is None:
+        return {}
+    out = {}
+    for k in ("argument_size_in_bytes", "output_size_in_bytes", "temp_size_in_bytes",
+              "generated_code_size_in_bytes", "alias_size_in_bytes"):
+        if hasattr(ma, k):
+            out[k] = int(getattr(ma, k))
+    if out:
+        out["total_mib"] = round(sum(v for k, v in out.items() if k != "generated_code_size_in_bytes") / 2**20, 1)
+    return out
+
+
+def matmul_flops_per_s(n: int, repeats: int) -> dict:
+    """fp32 ``(n, n) @ (n, n)`` jitted; 2 n^3 FLOPs per run; median of ``repeats``."""
+    import jax
+    import jax.numpy as jnp
+
+    ka, kb = jax.random.split(jax.random.key(0))
+    a = jax.random.normal(ka, (n, n), jnp.float32)
+    b = jax.random.normal(kb, (n, n), jnp.float32)
+    f = jax.jit(lambda x, y: jnp.dot(x, y, precision=jax.lax.Precision.HIGHEST))
+    f(a, b).block_until_ready()
+    med, times = _median_time(lambda: f(a, b).block_until_ready(), repeats)
+    flops = 2.0 * n ** 3
+    return {"n": n, "median_s": med, "flops_per_s": flops / med, "times_s": [round(t, 4) for t in times]}
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--height", type=int, default=480)
+    p.add_argument("--width", type=int, default=640)
+    p.add_argument("--batch", type=int, default=1)
+    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--tasks", default="flow,disparity")
+    p.add_argument("--preset", default="paper", help="config preset (paper or tiny)")
+    p.add_argument("--compat", default="official", choices=("official", "corrected"),
+                   help="config compat mode with random parameters (default official, as the released weights)")
+    p.add_argument("--checkpoint", help="model directory to time instead of random parameters")
+    p.add_argument("--matmul-n", type=int, default=2048, help="size of the matmul peak measurement")
+    p.add_argument("--train", action="store_true", help="time training-mode forward (all predictions) instead")
+    p.add_argument("--quick", action="store_true", help="smoke run: 64x96, 2 repeats, 512 matmul")
+    p.add_argument("--out", help="also write the JSON here")
+    args = p.parse_args(argv)
+    if args.quick:
+        args.height, args.width, args.repeats, args.matmul_n = 64, 96, 2, 512
+
+    import jax
+    import numpy as np
+
+    from ematch_jax.checkpoint import build_model, count_params
+    from ematch_jax.inference import Predictor
+
+    t0 = time.perf_counter()
+    if args.checkpoint:
+        predictor = Predictor.from_checkpoint(args.checkpoint)
+    else:
+        from ematch_jax.model import get_config
+
+        cfg = get_config(args.preset, compat=args.compat)
+        predictor = Predictor(build_model(cfg, random_params(cfg)), cfg)
+    cfg = predictor.cfg
+    setup_s = time.perf_counter() - t0
+
+    peak = matmul_flops_per_s(args.matmul_n, max(3, args.repeats))
+    stride = cfg.stride
+    h = -(-args.height // stride) * stride
+    w = -(-args.width // stride) * stride
+    rng = np.random.default_rng(0)
+    v0 = rng.standard_normal((args.batch, h, w, cfg.bins)).astype(np.float32)
+    v1 = rng.standard_normal((args.batch, h, w, cfg.bins)).astype(np.float32)
+    v0[rng.random(v0.shape) < 0.7] = 0.0  # voxel grids are mostly empty
+    v1[rng.random(v1.shape) < 0.7] = 0.0
+
+    results = {}
+    for task in [t.strip() for t in args.tasks.split(",") if t.strip()]:
+        if task not in cfg.tasks:
+            results[task] = {"error": f"model has no {task} head"}
+            continue
+        t0 = time.perf_counter()
+        compiled = predictor.compiled(v0.shape, task=task, train=args.train)
+        compile_s = time.perf_counter() - t0
+        params = predictor._params
+        jv0, jv1 = jax.device_put(v0), jax.device_put(v1)
+        t0 = time.perf_counter()
+        jax.block_until_ready(compiled(params, jv0, jv1))
+        first_s = time.perf_counter() - t0
+        med, times = _median_time(lambda: jax.block_until_ready(compiled(params, jv0, jv1)), args.repeats)
+        cost = _cost(compiled)
+        flops = cost.get("flops")
+        entry = {
+            "median_s": med,
+            "times_s": [round(t, 4) for t in times],
+            "first_run_s": round(first_s, 4),
+            "compile_s": round(compile_s, 2),
+            "cost_analysis": cost,
+            "memory_analysis": _memory(compiled),
+        }
+        if flops:
+            entry["gflops"] = flops / 1e9
+            entry["achieved_flops_per_s"] = flops / med
+            entry["flops_over_peak_s"] = flops / peak["flops_per_s"]
+            entry["time_over_flops_over_peak"] = med / (flops / peak["flops_per_s"])
+        results[task] = entry
+
+    out = {
+        "benchmark": "bench_model",
+        "model": {"preset": None if args.checkpoint else args.preset, "checkpoint": args.checkpoint,
+                  "parameters": count_params(predictor.model), "tasks": list(cfg.tasks), "compat": cfg.compat,
+                  "mode": "train (all predictions)" if args.train else "inference (last prediction)"},
+        "input": {"batch": args.batch, "height": h, "width": w, "bins": cfg.bins,
+                  "requested": [args.height, args.width]},
+        "repeats": args.repeats,
+        "matmul_fp32": peak,
+        "tasks": results,
+        "peak_rss_mib": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
+        "setup_s": round(setup_s, 2),
+        "environment": {
+            "jax": jax.__version__, "backend": jax.default_backend(),
+            "devices": [str(d) for d in jax.devices()], "cpu_count": os.cpu_count(),
+            "affinity": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
+            "xla_flags": os.environ.get("XLA_FLAGS", ""), "python": platform.python_version(),
+            "machine": platform.machine(),
+        },
+        "targets": {"issue": "time_over_flops_over_peak <= 1.4 (about 7 s at 480x640 on 2 cores)",
+                    "release_cpu_s": {"flow": 43.6, "disparity": 20.4}},
+    }
+    text = json.dumps(out, indent=2)
+    print(text)
+    if args.out:
+        Path(args.out).write_text(text + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
