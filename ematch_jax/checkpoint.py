@@ -129,10 +129,9 @@ def save_model(directory, cfg, params, metadata: dict | None = None, *, overwrit
     tmp = directory.parent / f".{directory.name}.tmp-{uuid.uuid4().hex[:8]}"
     try:
         tmp.mkdir()
-        ckptr = ocp.StandardCheckpointer()
-        ckptr.save(tmp / PARAMS_DIR, pure)
-        ckptr.wait_until_finished()
-        ckptr.close()
+        with ocp.StandardCheckpointer() as ckptr:
+            ckptr.save(tmp / PARAMS_DIR, pure)
+            ckptr.wait_until_finished()
         doc = {
             "format": FORMAT,
             "format_version": FORMAT_VERSION,
@@ -210,9 +209,8 @@ def load_params(directory) -> dict:
     if not pdir.is_dir():
         raise CheckpointError(f"{d}: model directory without its {PARAMS_DIR}/ folder")
     try:
-        ckptr = ocp.StandardCheckpointer()
-        tree = ckptr.restore(pdir)
-        ckptr.close()
+        with ocp.StandardCheckpointer() as ckptr:
+            tree = ckptr.restore(pdir)
     except Exception as e:  # Orbax raises many kinds on damaged trees
         raise CheckpointError(f"{pdir}: cannot restore parameters ({type(e).__name__}: {str(e)[:300]})") from None
     if not isinstance(tree, dict) or not tree:

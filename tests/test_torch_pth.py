@@ -272,3 +272,12 @@ def test_legacy_format(tmp_path):
     path.write_bytes(blob[:-8])
     with pytest.raises(CheckpointError, match="truncated"):
         load_state_dict(path)
+
+
+def test_numpy_scalars_and_plain_containers(tmp_path):
+    """Training checkpoints carry NumPy scalars and plain containers beside the tensors."""
+    extra = {"step": np.int64(5), "lr": np.float32(0.5), "hist": [1, 2.5, "x"], "flags": (True, None)}
+    path = write_pth(tmp_path / "meta.pth", None, {}, pkl=pickle.dumps(extra, protocol=2))
+    obj = load_object(path)
+    assert obj["step"] == 5 and obj["step"].dtype == np.int64
+    assert obj["lr"] == np.float32(0.5) and obj["hist"] == [1, 2.5, "x"] and obj["flags"] == (True, None)
