@@ -234,8 +234,9 @@ def voxel_grid(x, y, t, p, *, bins: int, height: int, width: int, valid=None,
         xa, ya = np.asarray(x, np.float64), np.asarray(y, np.float64)
         xf, yf = np.floor(xa), np.floor(ya)
         big = np.float64(2**30)
-        xy = (np.clip(xf, -big, big).astype(np.int32), (xa - xf).astype(np.float32),
-              np.clip(yf, -big, big).astype(np.int32), (ya - yf).astype(np.float32))
+        # (fractions stay float64: JAX makes them float32 unless x64 is on)
+        xy = (np.clip(np.nan_to_num(xf, nan=-1.0), -big, big).astype(np.int32), xa - xf,
+              np.clip(np.nan_to_num(yf, nan=-1.0), -big, big).astype(np.int32), ya - yf)
         fin = np.isfinite(xa) & np.isfinite(ya)
         valid = fin if valid is None else (np.asarray(valid, bool) & fin)
         x = xy[1]
@@ -255,8 +256,8 @@ def _time_weights_numpy(x, y, t, valid, *, bins, height, width):
         ok &= np.asarray(valid, bool)
     n = len(t)
     t0 = np.zeros(n, np.int32)
-    w_lo = np.zeros(n, np.float32)
-    w_hi = np.zeros(n, np.float32)
+    w_lo = np.zeros(n, np.float64)  # float32 inside JAX unless x64 is on
+    w_hi = np.zeros(n, np.float64)
     if not ok.any():
         return t0, w_lo, w_hi
     first = t[np.argmax(ok)]
@@ -302,6 +303,8 @@ def _voxel_impl(x, y, t, p, valid, tw, xy, *, bins, height, width, standardize, 
         ok = ok & valid
     any_ok = jnp.any(ok)
     pol = jnp.where(ok, jnp.where(p == 0, -1, p), 0)
+    fx = jnp.where(ok, fx, 0)
+    fy = jnp.where(ok, fy, 0)
     # invalid events: weight 0, cell parked at 0 so indices stay in bounds
     x0 = jnp.where(ok, x0, 0)
     y0 = jnp.where(ok, y0, 0)

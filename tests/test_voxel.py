@@ -1,0 +1,164 @@
+"""Voxel grid: the release's definition (parity fixture), padding, edge cases, gradients, transforms."""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from ematch_jax.voxel import (
+    capacity_bucket,
+    pad_events,
+    shorten_window,
+    subsample_events,
+    voxel_grid,
+    voxel_grid_numpy,
+)
+
+H, W, B = 12, 20, 5
+
+
+def _events(n, seed=0, t_span=100_000):
+    rng = np.random.default_rng(seed)
+    x = rng.uniform(0, W, n).astype(np.float32)
+    y = rng.uniform(0, H, n).astype(np.float32)
+    t = np.sort(rng.integers(0, t_span, n)).astype(np.int64) + 10**12  # absolute DSEC-like clock
+    p = rng.integers(0, 2, n).astype(np.int8)
+    return x, y, t, p
+
+
+def test_parity_with_release(parity_npz):
+    ev, ref = parity_npz["voxel_events"], parity_npz["voxel_out"].transpose(1, 2, 0)  # CHW -> HWC
+    for method in ("packed", "corners"):
+        v = np.asarray(voxel_grid(ev[:, 0], ev[:, 1], ev[:, 2], ev[:, 3], bins=15, height=64, width=96, method=method))
+        assert v.shape == (64, 96, 15) and v.dtype == np.float32
+        np.testing.assert_allclose(v, ref, atol=1e-5, rtol=0)
+        # the same non-zero cells (the release's float64 rounding leaves 4 cells at ~1e-16 here)
+        np.testing.assert_array_equal(v != 0, ref != 0)
+    # padded to a bucket with a valid mask: the same grid
+    pe = pad_events(ev)
+    assert len(pe["x"]) == 1024 and pe["valid"].sum() == len(ev)
+    v = np.asarray(voxel_grid(pe["x"], pe["y"], pe["t"], pe["p"], valid=pe["valid"], bins=15, height=64, width=96))
+    np.testing.assert_allclose(v, ref, atol=1e-5, rtol=0)
+    np.testing.assert_allclose(voxel_grid_numpy(*ev.T, bins=15, height=64, width=96), ref, atol=1e-6, rtol=0)
+
+
+@pytest.mark.parametrize("method", ["packed", "corners"])
+def test_matches_numpy_reference(method):
+    x, y, t, p = _events(3000, seed=1)
+    x[:5] = [0.0, W - 1e-3, 3.0, -0.5, W + 1.0]  # edges; the last two are outside the frame
+    y[:5] = [0.0, H - 1e-3, 4.0, 2.0, 3.0]
+    ref = voxel_grid_numpy(x, y, t, p, bins=B, height=H, width=W)
+    v = np.asarray(voxel_grid(x, y, t, p, bins=B, height=H, width=W, method=method))
+    np.testing.assert_allclose(v, ref, atol=2e-5, rtol=0)
+    np.testing.assert_array_equal(v != 0, ref != 0)
+    # raw (not standardised) values: exactly the trilinear sums
+    raw = voxel_grid_numpy(x, y, t, p, bins=B, height=H, width=W, standardize=False)
+    vr = np.asarray(voxel_grid(x, y, t, p, bins=B, height=H, width=W, method=method, standardize=False))
+    np.testing.assert_allclose(vr, raw, atol=1e-5, rtol=0)
+    # mass: each event inside [0, W-1] x [0, H-1] deposits exactly its polarity
+    one = np.asarray(voxel_grid(np.array([5.3]), np.array([6.7]), np.array([0]), np.array([0]), bins=B,
+                                height=H, width=W, method=method, standardize=False))
+    assert abs(one.sum() + 1) < 1e-6 and np.count_nonzero(one) == 4
+    # polarity conventions: 0/1 on disk == -1/+1
+    v_pm = np.asarray(voxel_grid(x, y, t, 2.0 * p - 1, bins=B, height=H, width=W, method=method))
+    np.testing.assert_array_equal(v, v_pm)
+    # standardised: mean 0 and std 1 over the non-zero cells
+    nz = v[v != 0]
+    assert abs(nz.mean()) < 1e-5 and abs(nz.std() - 1) < 1e-4
+
+
+def test_padding_shares_one_program_and_jits():
+    from ematch_jax.voxel import _voxel_jit
+
+    x, y, t, p = _events(700, seed=2)
+    before = None
+    grids = []
+    for n in (300, 500, 700):  # one capacity bucket (1024): one compiled program
+        pe = pad_events({"x": x[:n], "y": y[:n], "t": t[:n], "p": p[:n]})
+        assert pe["t"].dtype == np.int32 and pe["t"][0] == 0
+        v = np.asarray(voxel_grid(pe["x"], pe["y"], pe["t"], pe["p"], valid=pe["valid"], bins=B, height=H, width=W))
+        np.testing.assert_allclose(v, voxel_grid_numpy(x[:n], y[:n], t[:n], p[:n], bins=B, height=H, width=W),
+                                   atol=2e-5, rtol=0)
+        size = _voxel_jit.fn._cache_size()
+        assert before is None or size == before
+        before = size
+        grids.append(v)
+    assert capacity_bucket(1) == 1024 and capacity_bucket(1025) == 2048 and capacity_bucket(5, minimum=1) == 8
+    with pytest.raises(ValueError, match="capacity"):
+        pad_events({"x": x, "y": y, "t": t, "p": p}, capacity=10)
+    # inside jit and vmap (a batch of windows)
+    pes = [pad_events({"x": x[:n], "y": y[:n], "t": t[:n], "p": p[:n]}, capacity=1024) for n in (300, 500, 700)]
+    stack = {k: jnp.asarray(np.stack([pe[k] for pe in pes])) for k in pes[0]}
+    f = jax.jit(jax.vmap(lambda a, b, c, d, m: voxel_grid(a, b, c, d, valid=m, bins=B, height=H, width=W)))
+    out = np.asarray(f(stack["x"], stack["y"], stack["t"], stack["p"], stack["valid"]))
+    np.testing.assert_allclose(out, np.stack(grids), atol=1e-6, rtol=0)
+
+
+def test_degenerate_windows_are_finite():
+    kw = dict(bins=B, height=H, width=W)
+    # empty window, all-invalid window, events all outside the frame
+    assert np.all(np.asarray(voxel_grid(np.zeros(0), np.zeros(0), np.zeros(0, np.int64), np.zeros(0), **kw)) == 0)
+    pe = pad_events({"x": np.zeros(0), "y": np.zeros(0), "t": np.zeros(0, np.int64), "p": np.zeros(0)}, capacity=64)
+    v = np.asarray(voxel_grid(pe["x"], pe["y"], pe["t"], pe["p"], valid=pe["valid"], **kw))
+    assert v.shape == (H, W, B) and np.all(v == 0)
+    v = np.asarray(voxel_grid(np.array([-3.0, 50.0]), np.array([1.0, 1.0]), np.array([0, 9]), np.array([1, 0]), **kw))
+    assert np.all(v == 0)
+    # a single event: finite; at an integer position it fills one cell, whose value the mean removes
+    v = np.asarray(voxel_grid(np.array([3.0]), np.array([4.0]), np.array([7]), np.array([1]), **kw))
+    assert np.all(np.isfinite(v)) and np.all(v == 0)
+    v = np.asarray(voxel_grid(np.array([3.25]), np.array([4.5]), np.array([7]), np.array([1]), **kw))
+    assert np.all(np.isfinite(v)) and np.count_nonzero(v) == 4  # 4 spatial corners, bin 0
+    np.testing.assert_allclose(v, voxel_grid_numpy([3.25], [4.5], [7], [1], **kw), atol=1e-6)
+    # every event at one timestamp: all in bin 0, no division by zero
+    x, y, _, p = _events(50, seed=3)
+    v = np.asarray(voxel_grid(x, y, np.full(50, 123, np.int64), p, **kw))
+    assert np.all(np.isfinite(v)) and np.count_nonzero(v[..., 1:]) == 0 and np.count_nonzero(v[..., 0]) > 0
+    np.testing.assert_allclose(v, voxel_grid_numpy(x, y, np.full(50, 123), p, **kw), atol=2e-5)
+    # float timestamps under jit (traced): first and last event land exactly on bins 0 and B - 1
+    t = np.linspace(0.0, 1.0, 50).astype(np.float32)
+    f = jax.jit(lambda a, b, c, d: voxel_grid(a, b, c, d, **kw))
+    v = np.asarray(f(x, y, t, p))
+    np.testing.assert_allclose(v, voxel_grid_numpy(x, y, t.astype(np.float64), p, **kw), atol=2e-5)
+
+
+def test_gradients():
+    from jax.test_util import check_grads
+
+    rng = np.random.default_rng(4)
+    n = 40
+    with jax.enable_x64(True):
+        # away from integer coordinates, so that the trilinear weights are smooth
+        x = jnp.asarray(rng.integers(1, W - 2, n) + rng.uniform(0.2, 0.8, n))
+        y = jnp.asarray(rng.integers(1, H - 2, n) + rng.uniform(0.2, 0.8, n))
+        t = jnp.asarray(np.sort(rng.integers(0, 10_000, n)).astype(np.int32))
+        p = jnp.asarray(rng.choice([-1.0, 1.0], n) * rng.uniform(0.5, 1.5, n))
+        for method, standardize in (("packed", True), ("corners", False)):
+                def f(x, y, p):
+                    return voxel_grid(x, y, t, p, bins=B, height=H, width=W, method=method, standardize=standardize)
+
+                assert f(x, y, p).dtype == jnp.float64
+                check_grads(f, (x, y, p), order=1, modes=("fwd", "rev"), eps=1e-4, atol=1e-6, rtol=1e-6)
+        # gradients are not all zero: moving an event moves its mass
+        g = jax.grad(lambda x: jnp.sum(voxel_grid(x, y, t, p, bins=B, height=H, width=W, standardize=False)[..., 0] ** 2))(x)
+        assert np.count_nonzero(np.asarray(g)) > 0
+
+
+def test_subsample_and_shorten():
+    x, y, t, p = _events(100, seed=5)
+    arr = np.stack([x, y, t.astype(np.float64), p], axis=1)
+    d = {"x": x, "y": y, "t": t, "p": p}
+    s = subsample_events(d, keep_every=3)
+    assert len(s["x"]) == 34 and np.array_equal(s["t"], t[::3])
+    assert subsample_events(arr, keep_every=3).shape == (34, 4)
+    with pytest.raises(ValueError):
+        subsample_events(d, keep_every=0)
+    t_end = int(t[-1]) + 1
+    sh = shorten_window(d, t_end=t_end, factor=4, dt_us=100_000)
+    keep = (t >= t_end - 25_000) & (t < t_end)
+    assert np.array_equal(sh["t"], t[keep]) and 0 < len(sh["t"]) < 100
+    assert shorten_window(arr, t_end=t_end, factor=4).shape == (keep.sum(), 4)
+    assert len(shorten_window(d, t_end=t_end, factor=1)["x"]) == 100
+    import ematch_jax
+
+    assert ematch_jax.voxel_grid is voxel_grid and ematch_jax.subsample_events is subsample_events
