@@ -1,0 +1,94 @@
+"""Voxel cache: cache-voxels writes it (atomically, resumably), the readers use it, stale caches are refused."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from ematch_jax.cli import main
+from ematch_jax.errors import DataError
+from test_dsec import write_tiny_dsec  # the tiny DSEC-format fixture writer
+
+
+@pytest.fixture(scope="module")
+def root(tmp_path_factory):
+    r = tmp_path_factory.mktemp("dsec_cache")
+    write_tiny_dsec(r, train=("seq_a", "seq_b"), test=("seq_t",),
+                    splits={"flow": {"val": ["seq_b"]}, "disparity": {"val": ["seq_b"]}})
+    return r
+
+
+def test_cache_roundtrip_resume_and_readers(root, tmp_path, capsys):
+    from ematch_jax.data.dsec import DSECDisparity, DSECFlow
+
+    out = tmp_path / "cache"
+    assert main(["cache-voxels", "--data", str(root), "--task", "both", "--split", "train", "--out", str(out),
+                 "--bins", "5", "--no-progress"]) == 0
+    assert "7 samples written" in capsys.readouterr().out  # 3 flow + 4 disparity of seq_a
+    head = json.loads((out / "flow" / "cache.json").read_text())
+    assert head == {"format": 1, "task": "flow", "bins": 5, "dt_us": 100_000, "dtype": "float32"}
+    files = sorted(p.name for p in (out / "flow" / "train" / "seq_a").iterdir())
+    assert files == ["000000.gt.npy", "000000.npy", "000001.gt.npy", "000001.npy", "000002.gt.npy", "000002.npy"]
+    assert not list(out.rglob("*.tmp*"))
+    # the cached samples are the raw ones, exactly (float32)
+    for cls, key in ((DSECFlow, "flow"), (DSECDisparity, "disparity")):
+        raw, cached = cls(root, "train", bins=5), cls(root, "train", bins=5, cache_dir=out)
+        assert cached.cache is not None and len(raw) == len(cached)
+        for i in range(len(raw)):
+            a, b = raw[i], cached[i]
+            assert sorted(a) == sorted(b)
+            for k in ("v0", "v1", key, "valid"):
+                assert b[k].dtype == a[k].dtype
+                np.testing.assert_array_equal(a[k], b[k], err_msg=f"{cls.__name__}[{i}] {k}")
+            assert b["sequence"] == a["sequence"] and b["t_us" if key == "disparity" else "t_from_us"] == \
+                a["t_us" if key == "disparity" else "t_from_us"]
+    # a second run resumes: nothing to do; then val and test join the same cache
+    assert main(["cache-voxels", "--data", str(root), "--task", "flow", "--out", str(out), "--bins", "5",
+                 "--no-progress"]) == 0
+    assert "0 samples written, 3 already cached" in capsys.readouterr().out
+    (out / "flow" / "train" / "seq_a" / "000001.npy").unlink()  # an interrupted run
+    assert main(["cache-voxels", "--data", str(root), "--task", "flow", "--split", "all", "--out", str(out),
+                 "--bins", "5", "--no-progress"]) == 0
+    assert "7 samples written, 2 already cached" in capsys.readouterr().out  # 1 train + 3 val + 3 test
+    test = DSECFlow(root, "test", bins=5, cache_dir=out)
+    np.testing.assert_array_equal(test[2]["v1"], DSECFlow(root, "test", bins=5)[2]["v1"])
+    assert "flow" not in test[2] and int(test[2]["file_index"]) == 20
+    # a sample missing from the cache falls back to the event files
+    (out / "flow" / "train" / "seq_b" / "000000.npy").unlink()
+    np.testing.assert_array_equal(DSECFlow(root, "val", bins=5, cache_dir=out)[0]["v0"],
+                                  DSECFlow(root, "val", bins=5)[0]["v0"])
+
+
+def test_float16_and_invalidation(root, tmp_path, capsys):
+    from ematch_jax.data.dsec import DSECFlow
+
+    out = tmp_path / "c16"
+    assert main(["cache-voxels", "--data", str(root), "--task", "flow", "--out", str(out), "--bins", "5",
+                 "--dtype", "float16", "--no-progress"]) == 0
+    raw, c16 = DSECFlow(root, "train", bins=5), DSECFlow(root, "train", bins=5, cache_dir=out)
+    a, b = raw[1], c16[1]
+    assert b["v0"].dtype == np.float32
+    np.testing.assert_allclose(b["v0"], a["v0"], rtol=2**-11, atol=1e-7)
+    np.testing.assert_array_equal(b["flow"], a["flow"])  # ground truth stays exact
+    # readers refuse a cache built with other settings; the builder replaces it
+    with pytest.raises(DataError, match=r"cache was built with bins=5 but bins=15 is asked for"):
+        DSECFlow(root, "train", bins=15, cache_dir=out)
+    with pytest.raises(DataError, match=r"built with dt_us=100000 but dt_us=50000"):
+        DSECFlow(root, "train", bins=5, dt_us=50_000, cache_dir=out)
+    with pytest.raises(DataError, match="no flow voxel cache here"):
+        DSECFlow(root, "train", bins=5, cache_dir=tmp_path / "empty")
+    stale = out / "flow" / "train" / "seq_a" / "000000.npy"
+    assert main(["cache-voxels", "--data", str(root), "--task", "flow", "--out", str(out), "--bins", "7",
+                 "--no-progress"]) == 0
+    assert "3 samples written, 0 already cached" in capsys.readouterr().out
+    assert np.load(stale).shape[-1] == 7 and np.load(stale).dtype == np.float32
+    assert DSECFlow(root, "train", bins=7, cache_dir=out)[0]["v0"].shape[-1] == 7
+    # a corrupt cache file is an error naming it
+    stale.write_bytes(b"garbage")
+    with pytest.raises(DataError, match="000000.npy: corrupt cache file"):
+        DSECFlow(root, "train", bins=7, cache_dir=out)[0]
+    # CLI: a missing data folder is a clear error, not a traceback
+    assert main(["cache-voxels", "--data", str(tmp_path / "nope"), "--task", "flow", "--out", str(out),
+                 "--no-progress"]) == 1
+    assert "data directory not found" in capsys.readouterr().err
