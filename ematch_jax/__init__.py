@@ -12,6 +12,10 @@ _LAZY = {
     "voxel_grid": "ematch_jax.voxel",
     "subsample_events": "ematch_jax.voxel",
     "shorten_window": "ematch_jax.voxel",
+    "Predictor": "ematch_jax.inference",
+    "save_model": "ematch_jax.checkpoint",
+    "load_model": "ematch_jax.checkpoint",
+    "load_state_dict": "ematch_jax.torch_pth",
 }
 
 
