@@ -116,3 +116,129 @@ def test_eval_cli_errors(tmp_path, capsys):
     assert main(["eval", "--data", str(tmp_path), "--task", "flow", "--out", str(tmp_path / "m.json")]) == 1
     assert "exactly one of --checkpoint" in capsys.readouterr().err
     assert not (tmp_path / "m.json").exists()
+
+
+# --------------------------------------------------------------------------------------------------
+# end to end on tiny synthetic DSEC-format data
+
+
+@pytest.fixture(scope="module")
+def synth_root(tmp_path_factory):
+    from ematch_jax.data.synth import write_dataset
+
+    root = tmp_path_factory.mktemp("synth")
+    write_dataset(root, sequences=2, seed=0, height=64, width=64, duration_s=0.6, test_sequences=1, overwrite=True)
+    return root
+
+
+def _fresh_tiny_params(cfg, seed=0):
+    """Parameters of a freshly initialised tiny model: shapes from ``nnx.eval_shape`` (eager init of every
+    tensor is slow on a loaded CPU), values drawn here (fan-in scaled normal weights, zero vectors)."""
+    import math
+
+    import jax
+    from flax import nnx
+
+    from ematch_jax.model import EMatch
+
+    _, state = nnx.split(nnx.eval_shape(lambda: EMatch(cfg, rngs=nnx.Rngs(seed))))
+    rng = np.random.default_rng(seed)
+
+    def fill(x):
+        if len(x.shape) < 2:
+            return np.zeros(x.shape, x.dtype)
+        return (rng.normal(size=x.shape) / math.sqrt(math.prod(x.shape[:-1]))).astype(x.dtype)
+
+    return jax.tree_util.tree_map(fill, state)
+
+
+@pytest.fixture(scope="module")
+def tiny_model_dir(tmp_path_factory):
+    from ematch_jax.checkpoint import save_model
+    from ematch_jax.model import get_config
+
+    cfg = get_config("tiny", num_blocks=1)
+    return save_model(tmp_path_factory.mktemp("model") / "tiny", cfg, _fresh_tiny_params(cfg))
+
+
+@pytest.fixture(scope="module")
+def cached_predictors():
+    """``Predictor.from_checkpoint`` memoised per path for this module, so each (task, shape) compiles once."""
+    from ematch_jax.inference import Predictor
+
+    real = Predictor.from_checkpoint.__func__
+    cache = {}
+
+    def from_checkpoint(cls, path, x64=False):
+        key = (str(path), bool(x64))
+        if key not in cache:
+            cache[key] = real(cls, path, x64=x64)
+        return cache[key]
+
+    mp = pytest.MonkeyPatch()
+    mp.setattr(Predictor, "from_checkpoint", classmethod(from_checkpoint))
+    yield cache
+    mp.undo()
+
+
+def test_eval_cli_checkpoint_end_to_end(synth_root, tiny_model_dir, cached_predictors, tmp_path, capsys):
+    from ematch_jax.data.dsec import DSECFlow
+    from ematch_jax.inference import Predictor
+
+    out = tmp_path / "metrics.json"
+    pics = tmp_path / "pics"
+    rc = main(["eval", "--checkpoint", str(tiny_model_dir), "--data", str(synth_root), "--split", "val",
+               "--task", "flow", "--out", str(out), "--pictures", str(pics), "--pictures-per-sequence", "1",
+               "--no-progress"])
+    assert rc == 0
+    printed = capsys.readouterr().out
+    header = [ln for ln in printed.splitlines() if ln.startswith("sequence")][0]
+    assert header.split()[2:] == ["EPE", "1PE", "2PE", "3PE", "AE"]
+    rep = json.loads(out.read_text())
+    ds = DSECFlow(synth_root, "val", bins=15)
+    assert rep["evaluated"]["split"] == "val" and rep["evaluated"]["samples"] == len(ds) > 0
+    assert rep["evaluated"]["checkpoint"].endswith("tiny") and rep["evaluated"]["resolution"] == "full (no crop)"
+    seqs = sorted({str(ds[i]["sequence"]) for i in range(len(ds))})
+    assert sorted(rep["sequences"]) == seqs
+    assert len(rep["frames"]) == len(ds)
+    for conv in ("pooled", "per_frame"):
+        assert all(np.isfinite(rep["overall"][conv][k]) for k in rep["columns"])
+    # the numbers are those of the model on the reader's samples
+    pred = Predictor.from_checkpoint(tiny_model_dir)
+    item = ds[0]
+    p0 = pred(item["v0"][None], item["v1"][None], task="flow")["flow"]
+    ref = flow_metrics(p0, item["flow"][None], item["valid"][None])
+    assert rep["frames"][0]["EPE"] == pytest.approx(float(ref["EPE"]), rel=1e-4)
+    assert len(list(pics.rglob("*.png"))) == len(seqs)
+
+
+def test_eval_cli_baseline_and_test_split(synth_root, tmp_path):
+    from ematch_jax.data.dsec import DSECDisparity
+
+    out = tmp_path / "m.json"
+    assert main(["eval", "--baseline", "constant-disparity", "--data", str(synth_root), "--split", "val",
+                 "--task", "disparity", "--out", str(out), "--no-progress"]) == 0
+    rep = json.loads(out.read_text())
+    best = best_constant_disparity(DSECDisparity(synth_root, "train", bins=15))
+    assert rep["evaluated"]["constant_px"] == pytest.approx(best)
+    assert rep["overall"]["pooled"]["MAE"] > 0
+    # the synthetic test split carries ground truth in an extra folder: scored when the reader exposes it
+    test = DSECDisparity(synth_root, "test", bins=15)
+    rc = main(["eval", "--baseline", "constant-disparity", "--constant", "3", "--data", str(synth_root),
+               "--split", "test", "--task", "disparity", "--out", str(tmp_path / "t.json"), "--no-progress"])
+    if "disparity" in test[0]:
+        assert rc == 0 and json.loads((tmp_path / "t.json").read_text())["evaluated"]["samples"] == len(test)
+    else:
+        assert rc == 1 and not (tmp_path / "t.json").exists()
+
+
+def test_show_voxels(synth_root, tmp_path, capsys):
+    out = tmp_path / "v.png"
+    assert main(["show-voxels", "--data", str(synth_root), "--task", "disparity", "--index", "1",
+                 "--bins-grid", "--out", str(out)]) == 0
+    import png
+
+    w, h, _, _ = png.Reader(filename=str(out)).read()
+    assert w > 200 and h > 100
+    assert main(["show-voxels", "--data", str(synth_root), "--index", "9999", "--out", str(tmp_path / "x.png")]) == 1
+    assert "out of range" in capsys.readouterr().err

@@ -73,7 +73,7 @@ def run(args: argparse.Namespace) -> int:
     if args.checkpoint is not None:
         from ematch_jax.checkpoint import read_config
 
-        cfg = read_config(args.checkpoint)
+        cfg, _ = read_config(args.checkpoint)
         if args.task not in cfg.tasks:
             raise UserFacingError(f"{args.checkpoint}: the model has no {args.task} head (tasks: {', '.join(cfg.tasks)})")
         if bins is not None and bins != cfg.bins:
