@@ -1,0 +1,22 @@
+"""The EMatch network in Flax NNX.
+
+``get_config('paper'|'tiny', **overrides)``, ``EMatch(cfg, rngs=nnx.Rngs(0))``,
+``model(v0, v1, task='flow'|'disparity', train=False)``; pure form
+``graphdef, params = nnx.split(model)`` and ``forward(graphdef, params, v0, v1, task=..., train=...)``.
+"""
+from __future__ import annotations
+
+
+def _matcher_registry():
+    """Names of ``ematch_jax.matching.MATCHERS`` (None while that module is unavailable)."""
+    try:
+        from ematch_jax.matching import MATCHERS
+    except ImportError:  # pragma: no cover
+        return None
+    return set(MATCHERS)
+
+
+from ematch_jax.model.config import EMatchConfig, get_config, PRESETS  # noqa: E402
+from ematch_jax.model.ematch import EMatch, count_params, forward  # noqa: E402
+
+__all__ = ["EMatchConfig", "get_config", "PRESETS", "EMatch", "forward", "count_params"]

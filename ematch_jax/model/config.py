@@ -1,0 +1,222 @@
+"""EMatch configuration: one frozen, JSON-able dataclass and the named presets.
+
+``get_config('paper')`` is the released network (9,215,368 parameters with both heads);
+``get_config('tiny')`` keeps the same structure at CPU-test size.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+from typing import Any
+
+TASKS = ("flow", "disparity")
+DTYPES = ("float32", "bfloat16", "float16", "float64")
+COMPAT = ("official", "corrected")
+
+DEFAULT_MATCHERS = (("flow", ("global_2d", "local_2d")), ("disparity", ("global_1d", "local_1d")))
+
+
+def _as_matchers(value) -> tuple:
+    """Normalise ``{'flow': (a, b), ...}`` or a tuple of pairs into a sorted-by-TASKS tuple of pairs."""
+    items = dict(value.items() if isinstance(value, dict) else value)
+    return tuple((task, tuple(items[task])) for task in TASKS if task in items) + tuple(
+        (k, tuple(v)) for k, v in items.items() if k not in TASKS)
+
+
+@dataclasses.dataclass(frozen=True)
+class EMatchConfig:
+    """Every size and switch of the network. Field groups:
+
+    - input: ``bins`` voxel bins, cut into ``groups`` temporal groups (the TRN runs once per group).
+    - TRN: ``trn_dims`` hidden widths of the four ConvGRUs (1/2, 1/2, 1/4, 1/8), ``fpn_channels``,
+      ``feature_channels`` (C, output of the encoder and width of the attention).
+    - scales: ``multi_scale`` (1/8 then 1/4; False = 1/8 only, then convex x8 upsampling),
+      ``upsample_factor`` (of the finest scale, 4), ``attn_splits`` per scale, ``matchers``
+      per task and scale (names of ``ematch_jax.matching``), ``match_radius`` per scale.
+    - SCA: ``num_blocks`` (self layer + cross-with-FFN layer each), ``num_heads`` (only 1),
+      ``ffn_expansion``.
+    - refinement: ``num_refine`` iterations per scale, ``corr_radius`` of the 81-channel lookup,
+      ``hidden_dim`` / ``context_dim`` (ConvGRU state and context), ``motion_channels``
+      ``(convc1, convc2, convf1, convf2, out)``, ``upsampler_channels``.
+    - ``tasks``: heads present; ``compat``: ``'official'`` reproduces the release with its quirks,
+      ``'corrected'`` (default) looks disparity up at ``(x - d, y)`` and only the residual at scale 1.
+    - ablations (paper Table 4): ``use_trn`` (False: plain CNN on the stacked bins), ``use_convgru``
+      (False: the groups pass the same conv stack independently, no recurrence/FPN, and the 1/8 and
+      1/4 features are summed over groups), ``use_sca``, ``use_self_attn``, ``use_cross_attn``
+      (False: the second layer of a block attends to its own view), ``use_ffn``, ``use_position``,
+      ``use_refinement`` (False: matching only).
+    - ``dtype``: compute dtype (params stay float32; ``float64`` needs ``jax.enable_x64``);
+      ``remat``: rematerialise the TRN steps and the attention blocks in the backward pass.
+    """
+
+    bins: int = 15
+    groups: int = 5
+    trn_dims: tuple = (24, 32, 48, 64)
+    fpn_channels: int = 64
+    feature_channels: int = 128
+    multi_scale: bool = True
+    upsample_factor: int = 4
+    attn_splits: tuple = (1, 8)
+    matchers: Any = DEFAULT_MATCHERS
+    match_radius: tuple = (0, 4)
+    num_blocks: int = 6
+    num_heads: int = 1
+    ffn_expansion: int = 4
+    num_refine: int = 3
+    corr_radius: int = 4
+    hidden_dim: int = 128
+    context_dim: int = 128
+    motion_channels: tuple = (256, 192, 128, 64, 128)
+    upsampler_channels: int = 256
+    tasks: tuple = ("flow", "disparity")
+    compat: str = "corrected"
+    use_trn: bool = True
+    use_convgru: bool = True
+    use_sca: bool = True
+    use_self_attn: bool = True
+    use_cross_attn: bool = True
+    use_ffn: bool = True
+    use_position: bool = True
+    use_refinement: bool = True
+    dtype: str = "float32"
+    remat: bool = False
+
+    def __post_init__(self):
+        for name in ("trn_dims", "attn_splits", "match_radius", "motion_channels", "tasks"):
+            value = getattr(self, name)
+            if isinstance(value, str) or not hasattr(value, "__iter__"):
+                raise ValueError(f"EMatchConfig.{name} must be a sequence, got {value!r}")
+            object.__setattr__(self, name, tuple(value))
+        object.__setattr__(self, "matchers", _as_matchers(self.matchers))
+        self.validate()
+
+    # ------------------------------------------------------------------ derived
+    @property
+    def num_scales(self) -> int:
+        return 2 if self.multi_scale else 1
+
+    @property
+    def group_bins(self) -> int:
+        """Input channels of one TRN step."""
+        return self.bins // self.groups if self.use_trn else self.bins
+
+    @property
+    def final_factor(self) -> int:
+        """Upsampling factor of the last scale (4 with two scales, 8 with one)."""
+        return self.upsample_factor * (2 if not self.multi_scale else 1)
+
+    def scale_factor(self, scale: int) -> int:
+        return self.upsample_factor * 2 ** (self.num_scales - 1 - scale)
+
+    @property
+    def num_predictions(self) -> int:
+        """N: predictions returned in training mode."""
+        return self.num_scales * (1 + (self.num_refine if self.use_refinement else 0))
+
+    @property
+    def stride(self) -> int:
+        """H and W must be multiples of this (32 for the paper config)."""
+        import math
+
+        s = 32
+        for scale in range(self.num_scales):
+            s = math.lcm(s, (8 // 2 ** scale) * self.attn_splits[scale])
+        return s
+
+    def matcher_names(self, task: str) -> tuple:
+        return dict(self.matchers)[task]
+
+    # --------------------------------------------------------------- validation
+    def validate(self) -> None:
+        def bad(msg):
+            raise ValueError(f"invalid EMatchConfig: {msg}")
+
+        if not self.tasks or any(t not in TASKS for t in self.tasks) or len(set(self.tasks)) != len(self.tasks):
+            bad(f"tasks must be a non-empty subset of {TASKS}, got {self.tasks}")
+        if self.compat not in COMPAT:
+            bad(f"compat must be one of {COMPAT}, got {self.compat!r}")
+        if self.dtype not in DTYPES:
+            bad(f"dtype must be one of {DTYPES}, got {self.dtype!r}")
+        if self.bins < 1 or self.groups < 1 or (self.use_trn and self.bins % self.groups):
+            bad(f"bins ({self.bins}) must be divisible by groups ({self.groups})")
+        if len(self.trn_dims) != 4 or min(self.trn_dims) < 1:
+            bad(f"trn_dims must be 4 positive widths, got {self.trn_dims}")
+        if self.num_heads != 1:
+            bad("only num_heads=1 is implemented (as in the release)")
+        n = self.num_scales
+        if len(self.attn_splits) < n or len(self.match_radius) < n:
+            bad(f"attn_splits and match_radius need {n} entries")
+        if min(self.attn_splits[:n]) < 1:
+            bad(f"attn_splits must be >= 1, got {self.attn_splits}")
+        from ematch_jax.model import _matcher_registry
+
+        known = _matcher_registry()
+        for task in self.tasks:
+            names = dict(self.matchers).get(task)
+            if names is None or len(names) < n:
+                bad(f"matchers[{task!r}] needs {n} names, got {names}")
+            if known is not None:
+                for name in names[:n]:
+                    if name not in known:
+                        bad(f"unknown matcher {name!r} for {task} (known: {sorted(known)})")
+        if len(self.motion_channels) != 5:
+            bad(f"motion_channels must have 5 entries, got {self.motion_channels}")
+        if self.motion_channels[4] <= 2:
+            bad("motion_channels[4] must exceed the displacement channels")
+        for name in ("feature_channels", "hidden_dim", "context_dim", "fpn_channels",
+                     "upsampler_channels", "upsample_factor", "ffn_expansion"):
+            if getattr(self, name) < 1:
+                bad(f"{name} must be positive")
+        if self.num_blocks < 0 or self.num_refine < 0 or self.corr_radius < 1:
+            bad("num_blocks and num_refine must be >= 0 and corr_radius >= 1")
+
+    # ----------------------------------------------------------- serialisation
+    def to_dict(self) -> dict:
+        """JSON-able dict (tuples as lists, matchers as a dict)."""
+        out = {}
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if f.name == "matchers":
+                v = {k: list(names) for k, names in v}
+            elif isinstance(v, tuple):
+                v = list(v)
+            out[f.name] = v
+        return out
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "EMatchConfig":
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise ValueError(f"unknown EMatchConfig fields: {unknown}")
+        return cls(**d)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2, sort_keys=True)
+
+    def replace(self, **overrides) -> "EMatchConfig":
+        return dataclasses.replace(self, **overrides)
+
+
+PRESETS = {
+    "paper": {},
+    "tiny": dict(
+        trn_dims=(8, 8, 16, 16),
+        fpn_channels=8,
+        feature_channels=32,
+        num_blocks=2,
+        num_refine=1,
+        hidden_dim=32,
+        context_dim=32,
+        motion_channels=(32, 24, 16, 16, 32),
+        upsampler_channels=32,
+        attn_splits=(1, 2),
+    ),
+}
+
+
+def get_config(name: str = "paper", **overrides) -> EMatchConfig:
+    """Preset ``'paper'`` (the released sizes) or ``'tiny'`` (CPU tests), with field overrides."""
+    if name not in PRESETS:
+        raise ValueError(f"unknown EMatch preset {name!r} (known: {sorted(PRESETS)})")
+    return EMatchConfig(**{**PRESETS[name], **overrides})

@@ -1,0 +1,193 @@
+"""EMatch: TRN features, then per scale (1/8 global, 1/4 local) warp -> position -> SCA ->
+softmax matching -> ConvGRU refinement, with convex upsampling at the end.
+
+``EMatch(cfg, rngs=...)(v0, v1, task=..., train=...)``; inputs ``(B, H, W, bins)`` with ``H, W``
+multiples of ``cfg.stride`` (32). Train mode returns the stacked full-resolution predictions
+``(N, B, H, W, 2)`` (flow) / ``(N, B, H, W)`` (disparity), eval mode the last one.
+The pure form is :func:`forward`.
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+from ematch_jax.model.attention import FeatureTransformer
+from ematch_jax.model.config import EMatchConfig
+from ematch_jax.model.refinement import ContextProjection, UpdateBlock, Upsampler
+from ematch_jax.model.trn import FPN, TRNBackbone, trn_encode
+
+_DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16, "float16": jnp.float16, "float64": jnp.float64}
+
+
+def _lookup(f0, f1, coords, radius):
+    """81-channel correlation around ``coords`` (``ematch_jax.correlation`` when available)."""
+    try:
+        from ematch_jax.correlation import local_correlation_lookup
+    except ImportError:  # pragma: no cover - only until the shared module lands
+        local_correlation_lookup = None
+    if local_correlation_lookup is not None:
+        return local_correlation_lookup(f0, f1, coords, radius=radius)
+    from ematch_jax.warp import bilinear_sample
+
+    r = radius
+    outs = []
+    for i in range(-r, r + 1):        # x offset outer, y offset inner (RAFT's order)
+        for j in range(-r, r + 1):
+            s = bilinear_sample(f1, coords + jnp.asarray([i, j], coords.dtype))
+            outs.append(jnp.sum(f0 * s, axis=-1))
+    return jnp.stack(outs, axis=-1) / jnp.sqrt(jnp.asarray(f0.shape[-1], f0.dtype))
+
+
+class EMatch(nnx.Module):
+    """The EMatch network (parameter names follow the release's modules: ``backbone``, ``fpn``,
+    ``transformer``, ``refine_proj_{task}``, ``refine_{task}``, ``upsampler``)."""
+
+    def __init__(self, cfg: EMatchConfig, *, rngs: nnx.Rngs):
+        if not isinstance(cfg, EMatchConfig):
+            raise TypeError(f"EMatch needs an EMatchConfig, got {type(cfg).__name__}")
+        self.cfg = cfg
+        dt = _DTYPES[cfg.dtype]
+        c = cfg.feature_channels
+        recurrent = cfg.use_trn and cfg.use_convgru
+        self.backbone = TRNBackbone(cfg.group_bins, cfg.trn_dims, c, num_scales=cfg.num_scales,
+                                    recurrent=recurrent, dtype=dt, rngs=rngs)
+        self.fpn = FPN(cfg.trn_dims, cfg.fpn_channels, dtype=dt, rngs=rngs) if recurrent else None
+        self.transformer = (FeatureTransformer(c, cfg.num_blocks, ffn_expansion=cfg.ffn_expansion,
+                                               use_self=cfg.use_self_attn, use_cross=cfg.use_cross_attn,
+                                               use_ffn=cfg.use_ffn, dtype=dt, rngs=rngs)
+                            if cfg.use_sca else None)
+        if cfg.use_refinement:
+            corr_ch = (2 * cfg.corr_radius + 1) ** 2
+            for task in cfg.tasks:
+                d = 2 if task == "flow" else 1
+                setattr(self, f"refine_proj_{task}",
+                        ContextProjection(c, cfg.hidden_dim, cfg.context_dim, dtype=dt, rngs=rngs))
+                setattr(self, f"refine_{task}",
+                        UpdateBlock(corr_ch, d, hidden=cfg.hidden_dim, context=cfg.context_dim,
+                                    motion_channels=cfg.motion_channels, dtype=dt, rngs=rngs))
+        self.upsampler = Upsampler(2 + c, cfg.upsampler_channels, cfg.final_factor, dtype=dt, rngs=rngs)
+
+    # ------------------------------------------------------------------ checks
+    def _check_inputs(self, v0, v1, task):
+        cfg = self.cfg
+        if task not in cfg.tasks:
+            raise ValueError(f"EMatch: task {task!r} not in this model's tasks {cfg.tasks}")
+        if v0.ndim != 4 or v0.shape != v1.shape:
+            raise ValueError(f"EMatch: inputs must be two (B, H, W, bins) arrays of one shape, "
+                             f"got {v0.shape} and {v1.shape}")
+        b, h, w, bins = v0.shape
+        if bins != cfg.bins:
+            raise ValueError(f"EMatch: inputs have {bins} channels, the model expects bins={cfg.bins} "
+                             f"(NHWC layout: (B, H, W, bins))")
+        s = cfg.stride
+        if h % s or w % s:
+            raise ValueError(f"EMatch: input height and width must be multiples of {s}, got {h}x{w} "
+                             f"(pad them, e.g. with ematch_jax.inference.Predictor)")
+
+    # ---------------------------------------------------------------- forward
+    def __call__(self, v0, v1, *, task: str = "flow", train: bool = False):
+        cfg = self.cfg
+        self._check_inputs(v0, v1, task)
+        dt = _DTYPES[cfg.dtype]
+        acc = jnp.float64 if dt == jnp.float64 else jnp.float32
+        from ematch_jax.matching import get_matcher
+        from ematch_jax.position import add_position
+        from ematch_jax.upsample import convex_upsample, upsample_displacement
+        from ematch_jax.warp import coords_grid, warp
+
+        is_disp = task == "disparity"
+        b = v0.shape[0]
+        x = jnp.concatenate([v0, v1], axis=0).astype(dt)
+        feats = trn_encode(self.backbone, self.fpn, x, groups=cfg.groups if cfg.use_trn else 1,
+                           remat=cfg.remat)
+
+        def as_vector(d):
+            """Displacement (B, H, W, 2) of a flow or of a (positive, leftward) disparity."""
+            return jnp.concatenate([-d, jnp.zeros_like(d)], axis=-1) if is_disp else d
+
+        preds = []
+        flow = None
+        n_scales = cfg.num_scales
+        for scale in range(n_scales):
+            last_scale = scale == n_scales - 1
+            factor = cfg.scale_factor(scale)
+            splits = cfg.attn_splits[scale]
+            f0, f1 = feats[scale][:b], feats[scale][b:]
+            base = None
+            if flow is not None:
+                base = jax.lax.stop_gradient(upsample_displacement(flow, 2))
+                f1 = warp(f1, as_vector(base).astype(f1.dtype))
+            if cfg.use_sca:
+                if cfg.use_position:
+                    f0, f1 = add_position(f0, splits), add_position(f1, splits)
+                f0, f1 = self.transformer(f0, f1, splits=splits, remat=cfg.remat)
+            f0a, f1a = f0.astype(acc), f1.astype(acc)
+
+            # matching
+            matcher = get_matcher(cfg.matcher_names(task)[scale])
+            flow = matcher(f0a, f1a, radius=cfg.match_radius[scale])
+            if base is not None:
+                flow = base + flow
+            if is_disp:
+                flow = jnp.maximum(flow, 0)
+
+            mask = None
+            if last_scale:
+                mask = self.upsampler(jnp.concatenate([as_vector(flow).astype(dt), f0], axis=-1)).astype(acc)
+            final_match = last_scale and not cfg.use_refinement
+            if train or final_match:
+                preds.append(convex_upsample(flow, mask, factor) if last_scale
+                             else upsample_displacement(flow, factor))
+            if not cfg.use_refinement:
+                continue
+
+            # refinement
+            h, w = f0.shape[1:3]
+            coords0 = coords_grid(b, h, w, acc)
+            # lookup displacement: the release keeps it un-detached (compat: the full flow; corrected:
+            # only what the target was not already warped by)
+            offset = flow if (base is None or cfg.compat == "official") else flow - base
+            net, inp = getattr(self, f"refine_proj_{task}")(f0)
+            block = getattr(self, f"refine_{task}")
+            for it in range(cfg.num_refine):
+                flow = jax.lax.stop_gradient(flow)
+                if is_disp and cfg.compat == "official":
+                    look = jnp.concatenate([offset, offset], axis=-1)
+                else:
+                    look = as_vector(offset)
+                corr = _lookup(f0a, f1a, coords0 + look, cfg.corr_radius)
+                net, delta = block(net, inp, corr.astype(dt), flow.astype(dt))
+                delta = delta.astype(acc)
+                new = flow + delta
+                if is_disp:
+                    clamped = jnp.maximum(new, 0)
+                    offset = offset + delta + (clamped - new)
+                    new = clamped
+                else:
+                    offset = offset + delta
+                flow = new
+                final = last_scale and it == cfg.num_refine - 1
+                if final:
+                    preds.append(convex_upsample(flow, mask, factor))
+                elif train:
+                    preds.append(upsample_displacement(flow, factor))
+
+        out = jnp.stack(preds, axis=0) if train else preds[-1]
+        return out[..., 0] if is_disp else out
+
+
+def forward(graphdef, params, v0, v1, *, task: str = "flow", train: bool = False):
+    """Pure form: ``nnx.merge(graphdef, params)(v0, v1, task=task, train=train)``.
+
+    ``graphdef, params = nnx.split(model)``; shapes as :class:`EMatch`. Jit it with
+    ``static_argnames=('task', 'train')`` (``graphdef`` is static by construction: close over it or
+    pass it as a static argument).
+    """
+    model = nnx.merge(graphdef, params)
+    return model(v0, v1, task=task, train=train)
+
+
+def count_params(params) -> int:
+    """Total number of parameter values in a state / pytree of arrays."""
+    return int(sum(x.size for x in jax.tree.leaves(params)))
