@@ -16,6 +16,9 @@ _LAZY = {
     "save_model": "ematch_jax.checkpoint",
     "load_model": "ematch_jax.checkpoint",
     "load_state_dict": "ematch_jax.torch_pth",
+    "flow_metrics": "ematch_jax.metrics",
+    "disparity_metrics": "ematch_jax.metrics",
+    "evaluate": "ematch_jax.evaluation",
 }
 
 
