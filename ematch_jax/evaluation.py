@@ -130,6 +130,10 @@ def evaluate(predict_fn: PredictFn, dataset, task: str, *, batch_size: int = 1, 
         n = min(n, max_samples)
     acc = MetricAccumulator(task)
     key = GT_KEY[task]
+    gt_fn = getattr(dataset, "ground_truth", None)
+    if callable(gt_fn) and not gt_fn(0):  # fail before any inference (e.g. DSEC's test split)
+        raise DataError(f"{_describe(dataset)}: no {key} ground truth (the test split of real DSEC has none; "
+                        "evaluate 'val' instead)")
     bar = None
     if progress:
         from tqdm import tqdm

@@ -242,3 +242,16 @@ def test_show_voxels(synth_root, tmp_path, capsys):
     assert w > 200 and h > 100
     assert main(["show-voxels", "--data", str(synth_root), "--index", "9999", "--out", str(tmp_path / "x.png")]) == 1
     assert "out of range" in capsys.readouterr().err
+
+
+def test_eval_cli_test_split_without_ground_truth(synth_root, tmp_path, capsys):
+    import shutil
+
+    root = tmp_path / "dsec_like"
+    shutil.copytree(synth_root, root)
+    shutil.rmtree(root / "test_ground_truth")  # like real DSEC: the test split has no ground truth
+    out = tmp_path / "m.json"
+    assert main(["eval", "--baseline", "zero-flow", "--data", str(root), "--split", "test", "--task", "flow",
+                 "--out", str(out), "--no-progress"]) == 1
+    assert "no flow ground truth" in capsys.readouterr().err
+    assert not out.exists()

@@ -40,8 +40,6 @@ def run(args: argparse.Namespace) -> int:
     import os
     from pathlib import Path
 
-    import numpy as np
-
     from ematch_jax import __version__
     from ematch_jax.errors import UserFacingError
     from ematch_jax.evaluation import (
