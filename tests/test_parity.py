@@ -1,0 +1,99 @@
+"""Parity of the JAX EMatch (compat mode) with the released PyTorch network on the shared fixture.
+
+The fixture (``official/parity.npz``, ``official/weights.pth``) holds the release's 8 training
+predictions and its inference output for both tasks, in float32 and float64, for the unified
+model with random weights. One jitted training-mode forward per task and dtype checks all 8
+predictions, and its last one against the release's inference output (eval == last train
+prediction is asserted on the tiny model in ``test_model.py``).
+
+Tolerances. float32: 1e-2 px (the release's own float32 run differs from its float64 run by up to
+3e-3 px). float64: 5e-5 px. The release pins its position encoding to float32 even in float64
+(``cumsum(dtype=float32)``), and this random-weight network amplifies half-ulp float32 changes a lot:
+perturbing the float32 inputs by half an ulp moves our float64 outputs by 3e-6 px at scale 0 and
+2.4e-5 px at scale 1. Measured errors: flow 4.1e-6 (scale 0) / 3.3e-5 (scale 1), disparity 1.2e-5 /
+3.8e-5; fed the release's own scale-0 result, our scale 1 agrees to 8e-7 px.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+TOL_F32 = 1e-2
+TOL_F64 = 5e-5
+CASES = [("flow", "flow_v0", "flow_v1", "flow"), ("disparity", "disp_left", "disp_right", "disp")]
+
+
+@pytest.fixture(scope="module")
+def official(official_weights_path):
+    from ematch_jax.model.official import infer_config, state_dict_to_params
+    from ematch_jax.torch_pth import load_state_dict
+
+    sd = load_state_dict(official_weights_path)
+    cfg = infer_config(sd)
+    return sd, cfg, state_dict_to_params(sd, cfg)
+
+
+def test_param_counts():
+    from flax import nnx
+
+    from ematch_jax.model import EMatch, count_params, get_config
+
+    for tasks, n in [(("flow", "disparity"), 9_215_368), (("flow",), 6_720_904), (("disparity",), 6_714_632)]:
+        model = nnx.eval_shape(lambda: EMatch(get_config("paper", tasks=tasks), rngs=nnx.Rngs(0)))
+        assert count_params(nnx.state(model, nnx.Param)) == n, tasks
+
+
+def test_infer_config_of_release(official):
+    sd, cfg, _ = official
+    from ematch_jax.model import get_config
+
+    assert cfg == get_config("paper", compat="official")
+
+
+def _run(cfg, params, parity, a, b, task, x64):
+    import jax
+    import jax.numpy as jnp
+    from flax import nnx
+
+    from ematch_jax.model import EMatch, forward
+
+    dt = jnp.float64 if x64 else jnp.float32
+    graphdef, _ = nnx.split(nnx.eval_shape(lambda: EMatch(cfg, rngs=nnx.Rngs(0))), nnx.Param)
+    fn = jax.jit(lambda p, x0, x1: forward(graphdef, p, x0, x1, task=task, train=True))
+    nhwc = lambda x: jnp.asarray(np.transpose(parity[x], (0, 2, 3, 1)), dt)
+    out = np.asarray(fn(params, nhwc(a), nhwc(b)))
+    assert out.dtype == np.dtype(dt)
+    return out
+
+
+def _check(out, parity, key, task, suffix, tol):
+    ref = parity[f"{key}_train_preds{suffix}"]
+    ref_eval = parity[f"{key}_eval{suffix}"]
+    if task == "flow":
+        ref = np.transpose(ref, (0, 1, 3, 4, 2))
+        ref_eval = np.transpose(ref_eval, (0, 2, 3, 1))
+    assert out.shape == ref.shape
+    assert np.all(np.isfinite(out))
+    err = np.abs(out - ref).reshape(len(ref), -1).max(axis=1)
+    assert np.all(err < tol), f"{task}{suffix}: max error per prediction {err} (tolerance {tol})"
+    assert np.abs(out[-1] - ref_eval).max() < tol
+    assert np.abs(ref).max() > 10  # the fixture is not trivially small
+
+
+@pytest.mark.parametrize("task,a,b,key", CASES, ids=[c[0] for c in CASES])
+def test_parity_float32(official, parity_npz, task, a, b, key):
+    _, cfg, params = official
+    out = _run(cfg, params, parity_npz, a, b, task, x64=False)
+    _check(out, parity_npz, key, task, "", TOL_F32)
+
+
+@pytest.mark.fullsize
+@pytest.mark.parametrize("task,a,b,key", CASES, ids=[c[0] for c in CASES])
+def test_parity_float64(official, parity_npz, task, a, b, key):
+    import jax
+
+    _, cfg, params = official
+    with jax.enable_x64(True):
+        params64 = jax.tree.map(lambda x: jax.numpy.asarray(x, jax.numpy.float64), params)
+        out = _run(cfg.replace(dtype="float64"), params64, parity_npz, a, b, task, x64=True)
+    _check(out, parity_npz, key, task, "_f64", TOL_F64)
