@@ -25,7 +25,7 @@ from ematch_jax.warp import bilinear_sample
 
 __all__ = ["local_correlation_lookup", "all_pairs_correlation", "lookup_from_volume", "METHODS"]
 
-METHODS = ("rows", "taps", "patch")
+METHODS = ("taps", "rows")
 
 
 def _integer_correlations(f0, f1, x0, y0, radius: int, method: str):
@@ -45,44 +45,41 @@ def _integer_correlations(f0, f1, x0, y0, radius: int, method: str):
     oy = jnp.clip(y0, -(r + 2), h + r).astype(jnp.int32) - r + pad
     scale = jnp.asarray(math.sqrt(c), f0.dtype)
 
-    if method == "patch":
-        # One gather of a (2r+2, 2r+2, C) patch per pixel (memory: 100 feature maps at r = 4
-        # unless XLA fuses the gather into the reduction).
-        def one(img, oyb, oxb):
-            starts = jnp.stack([oyb.reshape(-1), oxb.reshape(-1)], axis=-1)   # (HW, 2)
-            patches = jax.vmap(lambda s: jax.lax.dynamic_slice(img, (s[0], s[1], jnp.int32(0)), (n, n, c)))(starts)
-            return patches.reshape(h, w, n, n, c)                           # [y, x] patch order
-        patches = jax.vmap(one)(fp, oy, ox)                                  # (B, H, W, nb, na, C)
-        corr = jnp.sum(f0[:, :, :, None, None, :] * patches, axis=-1) / scale
-        return jnp.swapaxes(corr, -1, -2)                                    # (B, H, W, a, b)
-
-    flat = fp.reshape(b, hp * wp, c)
-    gather = jax.vmap(lambda im, i: im[i])
+    # Flat 2-D gathers (batch folded into the row index): XLA compiles these far better than
+    # batched gathers, notably on CPU.
+    flat = fp.reshape(b * hp * wp, c)
+    q = f0.reshape(b * h * w, c)
+    base = (jnp.arange(b, dtype=jnp.int32)[:, None, None] * (hp * wp) + oy * wp + ox).reshape(-1)
+    # A sequential loop (lax.map) over the offsets keeps one gathered block alive at a time (XLA
+    # would otherwise schedule all gathers first), and jax.checkpoint makes the backward pass
+    # recompute each block instead of saving it: memory stays O(one block) in training too.
     if method == "rows":
-        # One gather per x offset a: a column of 2r+2 rows (memory: 2r+2 feature maps).
-        dy = jnp.arange(n, dtype=jnp.int32)
-        cols = []
-        for a in range(n):
-            idx = (oy[..., None] + dy) * wp + (ox[..., None] + a)            # (B, H, W, nb)
-            taps = gather(flat, idx.reshape(b, -1)).reshape(b, h, w, n, c)
-            cols.append(jnp.sum(f0[:, :, :, None, :] * taps, axis=-1))
-        return jnp.stack(cols, axis=-2) / scale
-    if method == "taps":
-        # One gather per integer neighbour (memory: one feature map at a time).
-        out = []
-        for a in range(n):
-            row = []
-            for bb in range(n):
-                idx = (oy + bb) * wp + (ox + a)
-                tap = gather(flat, idx.reshape(b, -1)).reshape(b, h, w, c)
-                row.append(jnp.sum(f0 * tap, axis=-1))
-            out.append(jnp.stack(row, axis=-1))
-        return jnp.stack(out, axis=-2) / scale
-    raise ValueError(f"local_correlation_lookup: unknown method {method!r}; choose one of {METHODS}")
+        # One step per x offset a: gather the 2r+2 taps below it, contract with f0 (block: 2r+2
+        # feature maps).
+        dy = jnp.arange(n, dtype=jnp.int32) * wp
+
+        @jax.checkpoint
+        def column(a):                                                     # -> (BHW, 2r+2)
+            taps = flat[(base + a)[:, None] + dy]                          # (BHW, 2r+2, C)
+            return jnp.einsum("pc,pnc->pn", q, taps, precision=jax.lax.Precision.HIGHEST)
+
+        corr = jnp.moveaxis(jax.lax.map(column, jnp.arange(n, dtype=jnp.int32)), 0, 1)  # (BHW, a, b)
+    elif method == "taps":
+        # One step per integer neighbour (block: one feature map).
+        @jax.checkpoint
+        def tap(ab):                                                       # -> (BHW,)
+            return jnp.sum(q * flat[base + ab[1] * wp + ab[0]], axis=-1)
+
+        grid = jnp.stack(jnp.meshgrid(jnp.arange(n, dtype=jnp.int32), jnp.arange(n, dtype=jnp.int32),
+                                      indexing="ij"), axis=-1).reshape(n * n, 2)   # (a, b), b inner
+        corr = jnp.moveaxis(jax.lax.map(tap, grid), 0, 1).reshape(-1, n, n)        # (BHW, a, b)
+    else:
+        raise ValueError(f"local_correlation_lookup: unknown method {method!r}; choose one of {METHODS}")
+    return corr.reshape(b, h, w, n, n) / scale
 
 
 def local_correlation_lookup(f0: jax.Array, f1: jax.Array, coords: jax.Array, radius: int = 4,
-                             *, method: str = "rows") -> jax.Array:
+                             *, method: str = "taps") -> jax.Array:
     """Bilinear lookup of the all-pairs correlation around ``coords``, without building it.
 
     Args:
@@ -90,8 +87,10 @@ def local_correlation_lookup(f0: jax.Array, f1: jax.Array, coords: jax.Array, ra
       f1: ``(B, H, W, C)`` target feature.
       coords: ``(B, H, W, 2)`` pixel coordinates ``(x, y)`` into ``f1`` (``coords0 + flow``).
       radius: ``r``; ``(2r+1)^2`` channels (81 for the release's r = 4).
-      method: ``'rows'`` (default: 2r+2 gathers of 2r+2 taps), ``'taps'`` ((2r+2)^2 gathers of one
-        tap) or ``'patch'`` (one patch gather); the same numbers, different speed and memory.
+      method: ``'taps'`` (default: a loop over the (2r+2)^2 integer neighbours, one gathered
+        feature map at a time) or ``'rows'`` (a loop over the 2r+2 x offsets, 2r+2 taps per
+        step); the same numbers, different speed (``experiments/bench_correlation.py``: on CPU,
+        120x160x128, r = 4, 'taps' is ~2x faster and needs ~4x less memory).
 
     Returns:
       ``(B, H, W, (2r+1)^2)``; channel ``i*(2r+1) + j`` is the volume ``f0 . f1 / sqrt(C)`` sampled

@@ -1,0 +1,75 @@
+"""Speed of the on-the-fly correlation lookup variants (and the release's volume approach).
+
+Prints one JSON object per line: variant, shape, forward and forward+backward milliseconds
+(median of ``--repeat`` runs after compilation). Default size: 1/4 of 480x640, C = 128, r = 4.
+
+    python experiments/bench_correlation.py                      # 120x160, all variants
+    python experiments/bench_correlation.py --height 24 --width 32 --repeat 2   # smoke
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ematch_jax.correlation import METHODS, all_pairs_correlation, local_correlation_lookup, lookup_from_volume
+
+
+def temp_mib(fn, args):
+    """XLA's temporary buffer size of the compiled ``fn`` (MiB), where the backend reports it."""
+    try:
+        return round(fn.lower(*args).compile().memory_analysis().temp_size_in_bytes / 2 ** 20, 1)
+    except Exception:  # noqa: BLE001 - not every backend implements memory_analysis
+        return None
+
+
+def timed(fn, args, repeat):
+    jax.block_until_ready(fn(*args))                       # compile
+    times = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        times.append(time.perf_counter() - t0)
+    return 1e3 * float(np.median(times))
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--batch", type=int, default=1)
+    p.add_argument("--height", type=int, default=120)
+    p.add_argument("--width", type=int, default=160)
+    p.add_argument("--channels", type=int, default=128)
+    p.add_argument("--radius", type=int, default=4)
+    p.add_argument("--repeat", type=int, default=5)
+    p.add_argument("--variants", default=",".join(METHODS) + ",volume")
+    p.add_argument("--no-backward", action="store_true")
+    a = p.parse_args()
+    rng = np.random.default_rng(0)
+    shape = (a.batch, a.height, a.width, a.channels)
+    f0 = jnp.asarray(rng.normal(size=shape), jnp.float32)
+    f1 = jnp.asarray(rng.normal(size=shape), jnp.float32)
+    grid = np.stack(np.meshgrid(np.arange(a.width), np.arange(a.height), indexing="xy"), -1)
+    coords = jnp.asarray(grid[None] + rng.normal(scale=3.0, size=(a.batch, a.height, a.width, 2)), jnp.float32)
+    for v in a.variants.split(","):
+        if v == "volume":
+            look = lambda x, y, c: lookup_from_volume(all_pairs_correlation(x, y), c, a.radius)
+        else:
+            look = lambda x, y, c, v=v: local_correlation_lookup(x, y, c, a.radius, method=v)
+        fwd = jax.jit(look)
+        row = {"variant": v, "shape": list(shape), "radius": a.radius, "device": jax.devices()[0].device_kind,
+               "forward_ms": round(timed(fwd, (f0, f1, coords), a.repeat), 3),
+               "forward_temp_mib": temp_mib(fwd, (f0, f1, coords))}
+        if not a.no_backward:
+            loss = lambda x, y, c: jnp.sum(jnp.sin(look(x, y, c)))
+            bwd = jax.jit(jax.grad(loss, argnums=(0, 1, 2)))
+            row["forward_backward_ms"] = round(timed(bwd, (f0, f1, coords), a.repeat), 3)
+            row["forward_backward_temp_mib"] = temp_mib(bwd, (f0, f1, coords))
+        print(json.dumps(row), flush=True)
+
+
+if __name__ == "__main__":
+    main()
