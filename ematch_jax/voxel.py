@@ -20,13 +20,15 @@ Definition (``datasets/DSEC/utils/EventToVoxel.py`` of the release, see ``shared
 Output layout is ``(H, W, bins)`` (NHWC without the batch), float32 (float64 for float64 inputs
 with x64 enabled).
 
-Speed on XLA:CPU. Scatter is the whole cost, and XLA:CPU pays ~5-10 ns per scattered *element*
-(plus the page faults of every freshly allocated intermediate), so the default ``method="packed"``
-halves the element count: the two temporal neighbours of a spatial corner travel as one
-``complex64`` (real part -> bin ``floor t*``, imaginary part -> bin ``floor t* + 1``) and the 4
-spatial corners are one 2x2 scatter window per event; the two halves are added after the scatter.
-Every cell still receives exactly the same float32 products as the 8-corner form
-(``method="corners"``, 8 scalar scatters), only summed in a different order.
+Speed on XLA:CPU. Scatter is the whole cost: XLA:CPU scatters one element at a time, and random
+read-modify-writes over a 20-40 MB grid miss the cache, and every large temporary is page-faulted
+afresh on each call. So (:func:`_splat`) the grid is laid out ``(bins, H, W)`` while scattering
+(time-sorted events then touch one or two ~2 MB planes at a time), events go through in chunks of
+:data:`CHUNK` under ``lax.scan`` (small temporaries), and the default ``method="packed"`` halves
+the element count: the two temporal neighbours of a spatial corner travel as one ``complex64``
+(real part -> bin ``floor t*``, imaginary part -> bin ``floor t* + 1``), 4 scatters per event
+instead of 8. Every cell receives exactly the same float32 products as the plain 8-corner form
+(``method="corners"``), only summed in another order. ``experiments/bench_data.py`` measures it.
 
 Fixed capacity: pad windows with :func:`pad_events` (next power of two by default) and pass its
 ``valid`` mask, so that windows with different event counts share one compiled program.
@@ -339,37 +341,75 @@ def _voxel_impl(x, y, t, p, valid, tw, xy, *, bins, height, width, standardize, 
     else:
         t0c, w_lo, w_hi = tw
         w_lo, w_hi = w_lo.astype(dtype), w_hi.astype(dtype)
-    pib = lax.GatherScatterMode.PROMISE_IN_BOUNDS
-    hp, wp = height + 1, width + 1  # one row / column of padding for the +1 corners
-    if method == "packed":
-        cdtype = jnp.complex128 if dtype == jnp.float64 else jnp.complex64
-        wy = jnp.stack([1 - fy, fy], -1) * pol[:, None]
-        wx = jnp.stack([1 - fx, fx], -1)
-        wxy = wy[:, :, None] * wx[:, None, :]  # (N, 2, 2)
-        upd = lax.complex(wxy * w_lo[:, None, None], wxy * w_hi[:, None, None]).astype(cdtype)
-        idx = jnp.stack([y0, x0, t0c + 1], -1)
-        dn = lax.ScatterDimensionNumbers(update_window_dims=(1, 2), inserted_window_dims=(2,),
-                                         scatter_dims_to_operand_dims=(0, 1, 2))
-        g = lax.scatter_add(jnp.zeros((hp, wp, bins + 1), cdtype), idx, upd, dn, mode=pib)
-        g = g[:height, :width]
-        # slot s holds real -> bin s - 1, imag -> bin s
-        grid = g.real[..., 1:] + g.imag[..., :-1]
-    else:
-        flat = (y0 * wp + x0) * (bins + 1) + (t0c + 1)
-        dn = lax.ScatterDimensionNumbers(update_window_dims=(), inserted_window_dims=(0,),
-                                         scatter_dims_to_operand_dims=(0,))
-        g = jnp.zeros((hp * wp * (bins + 1),), dtype)
-        for dy in (0, 1):
-            for dx in (0, 1):
-                wxy = pol * (fx if dx else 1 - fx) * (fy if dy else 1 - fy)
-                for dt, wt in ((0, w_lo), (1, w_hi)):
-                    off = (dy * wp + dx) * (bins + 1) + dt
-                    g = lax.scatter_add(g, (flat + off)[:, None], wxy * wt, dn, mode=pib)
-        grid = g.reshape(hp, wp, bins + 1)[:height, :width, 1:]
+    grid = _splat(x0, y0, t0c, fx, fy, w_lo, w_hi, pol, bins=bins, height=height, width=width,
+                  dtype=dtype, method=method)
     grid = grid.astype(dtype)
     if standardize:
         grid = _standardize(grid)
     return jnp.where(any_ok, grid, jnp.zeros_like(grid))
+
+
+CHUNK = 4096  # events per scatter step (the updates of one step stay in cache)
+
+
+def _splat(x0, y0, t0c, fx, fy, w_lo, w_hi, pol, *, bins, height, width, dtype, method):
+    """Scatter the trilinear weights -> ``(height, width, bins)`` (un-standardised).
+
+    Per event: lower cell ``(x0, y0)`` (in the frame), temporal slot ``t0c`` in ``[-1, bins - 1]``
+    with weights ``w_lo`` (bin ``t0c``) and ``w_hi`` (bin ``t0c + 1``), zero for invalid corners.
+    The grid is laid out ``(bins, H + 1, W + 1)`` while scattering: events are time-sorted, so one
+    chunk of events touches one or two planes (~2 MB at 480x640) instead of the whole grid, which
+    keeps the read-modify-writes in cache. ``lax.scan`` over chunks keeps the materialised
+    per-chunk index/update arrays small (no page faults on large temporaries).
+    """
+    import jax.numpy as jnp
+    from jax import lax
+
+    n = x0.shape[0]
+    chunk = min(CHUNK, n)
+    pad = (-n) % chunk
+    arrs = (x0, y0, t0c, fx, fy, w_lo, w_hi, pol)
+    if pad:
+        arrs = tuple(jnp.pad(a, (0, pad)) for a in arrs)  # padded events carry zero weight
+    arrs = tuple(a.reshape(-1, chunk) for a in arrs)
+    hp, wp = height + 1, width + 1  # one row / column of padding for the +1 corners
+    plane = hp * wp
+    dn = lax.ScatterDimensionNumbers(update_window_dims=(), inserted_window_dims=(0,),
+                                     scatter_dims_to_operand_dims=(0,))
+    pib = lax.GatherScatterMode.PROMISE_IN_BOUNDS
+    if method == "packed":
+        # slot s = t0c + 1 in [0, bins]: real part -> bin s - 1, imaginary part -> bin s
+        cdtype = jnp.complex128 if dtype == jnp.float64 else jnp.complex64
+
+        def step(g, c):
+            x0, y0, t0c, fx, fy, w_lo, w_hi, pol = c
+            base = ((t0c + 1) * hp + y0) * wp + x0
+            for dy in (0, 1):
+                for dx in (0, 1):
+                    w = pol * (fx if dx else 1 - fx) * (fy if dy else 1 - fy)
+                    upd = lax.complex(w * w_lo, w * w_hi).astype(cdtype)
+                    g = lax.scatter_add(g, (base + dy * wp + dx)[:, None], upd, dn, mode=pib)
+            return g, None
+
+        g, _ = lax.scan(step, jnp.zeros(((bins + 1) * plane,), cdtype), arrs)
+        g = g.reshape(bins + 1, hp, wp)[:, :height, :width]
+        grid = g.real[1:] + g.imag[:-1]
+    else:
+        # slot = bin + 1 in [0, bins + 1]; slots 0 and bins + 1 collect nothing but zero weights
+
+        def step(g, c):
+            x0, y0, t0c, fx, fy, w_lo, w_hi, pol = c
+            base = ((t0c + 1) * hp + y0) * wp + x0
+            for dt, wt in ((0, w_lo), (1, w_hi)):
+                for dy in (0, 1):
+                    for dx in (0, 1):
+                        w = pol * (fx if dx else 1 - fx) * (fy if dy else 1 - fy) * wt
+                        g = lax.scatter_add(g, (base + (dt * hp + dy) * wp + dx)[:, None], w, dn, mode=pib)
+            return g, None
+
+        g, _ = lax.scan(step, jnp.zeros(((bins + 2) * plane,), dtype), arrs)
+        grid = g.reshape(bins + 2, hp, wp)[1:bins + 1, :height, :width]
+    return jnp.transpose(grid, (1, 2, 0))
 
 
 def _standardize(grid):
