@@ -190,3 +190,19 @@ def test_predict_raw_events_file_errors(synth_root, tiny_model_dir, reuse_predic
     assert main(["predict", "--checkpoint", str(tiny_model_dir), "--task", "flow", "--data", str(synth_root),
                  "--split", "train", "--sequence", "no_such_seq", "--out", str(tmp_path / "o")]) == 1
     capsys.readouterr()
+
+
+def test_run_dsec_api_limits_and_no_pictures(synth_root, tiny_model_dir, reuse_predictor, tmp_path):
+    import argparse
+
+    from ematch_jax import predict_dsec
+    from ematch_jax.data.dsec import DSECFlow
+
+    out = tmp_path / "few"
+    args = argparse.Namespace(checkpoint=str(tiny_model_dir), task="flow", data=str(synth_root), split="train",
+                              sequence=None, out=str(out), x64=False, all_predictions=False, max_samples=1,
+                              no_pictures=True)
+    assert predict_dsec.run_dsec(args) == 0
+    seqs = DSECFlow(synth_root, "train", bins=15).sequences
+    assert sorted(p.parent.name for p in out.rglob("*.npz")) == sorted(seqs)  # one per sequence
+    assert not list(out.rglob("*.png"))
