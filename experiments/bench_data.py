@@ -27,12 +27,19 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
+_CPU: dict = {}
+
+
 def _median_time(fn, repeats: int) -> float:
-    ts = []
+    """Median wall time; the median CPU time of this process goes to ``_CPU["last"]`` (on a shared
+    machine CPU time is the steadier number; both are reported)."""
+    ts, cs = [], []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        c0, t0 = time.process_time(), time.perf_counter()
         fn()
         ts.append(time.perf_counter() - t0)
+        cs.append(time.process_time() - c0)
+    _CPU["last"] = float(np.median(cs))
     return float(np.median(ts))
 
 
@@ -65,6 +72,7 @@ def bench_voxels(n: int, *, height: int, width: int, bins: int, repeats: int, nu
         dt = _median_time(lambda: jax.block_until_ready(f(*args)), repeats)
         out[f"jax_{method}_ms"] = round(dt * 1e3, 2)
         out[f"jax_{method}_Mev_s"] = round(n / dt / 1e6, 2)
+        out[f"jax_{method}_cpu_ms"] = round(_CPU["last"] * 1e3, 2)
         ref = np.asarray(r) if ref is None else ref
         out[f"{method}_max_diff_vs_packed"] = float(np.abs(np.asarray(r) - ref).max())
     # what DSECFlow does: NumPy events in, NumPy voxels out (padding and host<->device included)
@@ -74,10 +82,12 @@ def bench_voxels(n: int, *, height: int, width: int, bins: int, repeats: int, nu
                                                     width=width)), repeats)
     out["jax_from_numpy_ms"] = round(dt * 1e3, 2)
     out["jax_from_numpy_Mev_s"] = round(n / dt / 1e6, 2)
+    out["jax_from_numpy_cpu_ms"] = round(_CPU["last"] * 1e3, 2)
     dt_np = _median_time(lambda: voxel_grid_numpy(ev["x"], ev["y"], ev["t"], ev["p"], bins=bins, height=height,
                                                   width=width), numpy_repeats)
     out["numpy_add_at_ms"] = round(dt_np * 1e3, 1)
     out["numpy_add_at_Mev_s"] = round(n / dt_np / 1e6, 2)
+    out["numpy_add_at_cpu_ms"] = round(_CPU["last"] * 1e3, 1)
     out["speedup_packed_vs_numpy"] = round(dt_np / (out["jax_packed_ms"] / 1e3), 1)
     v_np = voxel_grid_numpy(ev["x"], ev["y"], ev["t"], ev["p"], bins=bins, height=height, width=width)
     out["max_diff_vs_numpy"] = float(np.abs(ref - v_np).max())
@@ -184,7 +194,7 @@ def main(argv=None) -> int:
     H, W, B = 480, 640, 15
     events = args.events or ([1 << 18] if quick else [1 << 20, 1 << 22])
     repeats = args.repeats or (3 if quick else 7)
-    doc = {"benchmark": "data", "quick": quick, "device": str(jax.devices()[0]), "backend": jax.default_backend(),
+    doc = {"benchmark": "data", "quick": quick, "load_average": list(os.getloadavg()), "device": str(jax.devices()[0]), "backend": jax.default_backend(),
            "cpu_count": os.cpu_count(), "platform": platform.platform(), "jax": jax.__version__,
            "xla_flags": os.environ.get("XLA_FLAGS", ""), "target_Mev_s": 50, "voxels": []}
     for n in events:

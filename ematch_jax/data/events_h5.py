@@ -147,6 +147,11 @@ class EventSlicer:
     def t_last_us(self) -> int:
         return self._t_last_file + self.t_offset
 
+    @property
+    def t_end_us(self) -> int:
+        """End of the recording: its last event or the last millisecond ``ms_to_idx`` covers."""
+        return max(self._t_last_file, (len(self.ms_to_idx) - 1) * 1000) + self.t_offset
+
     # -- slicing -----------------------------------------------------------------------------------
     def _read(self, key: str, a: int, b: int) -> np.ndarray:
         try:
@@ -178,10 +183,10 @@ class EventSlicer:
             raise DataError(f"{self.path}: window end {t1_us} us is before its start {t0_us} us")
         if self.num_events == 0:
             raise DataError(f"{self.path}: the file holds no events")
-        if t1_us <= self.t_first_us or t0_us > self.t_last_us:
+        if t1_us <= self.t_first_us or t0_us > self.t_end_us:
             raise DataError(
                 f"{self.path}: window [{t0_us}, {t1_us}) us is outside the recording "
-                f"[{self.t_first_us}, {self.t_last_us}] us (t_offset {self.t_offset}); wrong timestamp file?")
+                f"[{self.t_first_us}, {self.t_end_us}] us (t_offset {self.t_offset}); wrong timestamp file?")
         with self._lock:
             return self.index_of(t0_us - self.t_offset), self.index_of(t1_us - self.t_offset)
 
