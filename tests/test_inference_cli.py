@@ -155,3 +155,22 @@ def test_official_weights_reproduce_release(tmp_path, parity_npz, capsys):
     assert flow.shape == want.shape == (2, 64, 96, 2)
     assert np.abs(want).max() > 10  # a non-trivial reference
     np.testing.assert_allclose(flow, want, atol=1e-2, rtol=0)
+
+
+def test_import_official_names_bad_tensors(tmp_path, capsys):
+    """A release-format file with a missing, an extra and a mis-shaped tensor: every one is named."""
+    from ematch_jax.torch_pth import load_state_dict
+    from tests.test_torch_pth import T, write_pth
+
+    sd = load_state_dict(official_fixture("weights.pth"))
+    del sd["fpn.smooth2.bias"]
+    sd["backbone.extra.weight"] = np.ones((3,), np.float16)
+    sd["upsampler.2.bias"] = np.zeros((143,), np.float16)
+    storages = {str(i): ("HalfStorage", v.reshape(-1)) for i, v in enumerate(sd.values())}
+    records = {k: T(str(i), v.shape) for i, (k, v) in enumerate(sd.items())}
+    path = write_pth(tmp_path / "bad.pth", {"model": records}, storages)
+    assert main(["import-official", str(path), str(tmp_path / "out")]) == 1
+    err = capsys.readouterr().err
+    for name in ("fpn.smooth2.bias", "backbone.extra.weight", "upsampler.2.bias", str(path)):
+        assert name in err, name
+    assert not (tmp_path / "out").exists()
