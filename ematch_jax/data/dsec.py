@@ -18,9 +18,10 @@ Layout and file formats: ``shared/spec/DATA.md``. Samples::
 generator's extra ``test_ground_truth/`` folder holds ``%06d.png % file_index``), ``file_index``
 from the CSV (the name of the submission PNG).
 
-Ground-truth file names. DSEC names the maps by the index of the 20 Hz image they belong to:
-flow maps exist for every other image (10 Hz), so names step by 2 (``000002.png``,
-``000004.png``, ...; flow ``i`` is from image ``i`` to image ``i + 2``), disparity maps likewise.
+Ground-truth file names. DSEC names the maps by the index of the 20 Hz image they belong to
+(for flow, as we read DSEC's documentation, the image at ``from_timestamp_us``): maps exist for
+every other image (10 Hz), so names step by 2 (``000002.png``, ``000004.png``, ...; the synthetic
+generator writes flow ``i`` from image ``i`` to image ``i + 2``), disparity maps likewise.
 The release does not parse the numbers: it sorts the PNGs numerically and pairs the ``k``-th file
 with the ``k``-th row of ``forward_timestamps.txt`` / ``timestamps.txt``. So do we, and a folder
 whose PNG count differs from its timestamp rows is an error.
