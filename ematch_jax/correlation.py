@@ -68,7 +68,8 @@ def _integer_correlations(f0, f1, x0, y0, radius: int, method: str):
         # One step per integer neighbour (block: one feature map).
         @jax.checkpoint
         def tap(ab):                                                       # -> (BHW,)
-            return jnp.sum(q * flat[base + ab[1] * wp + ab[0]], axis=-1)
+            return jnp.einsum("pc,pc->p", q, flat[base + ab[1] * wp + ab[0]],
+                              precision=jax.lax.Precision.HIGHEST)
 
         grid = jnp.stack(jnp.meshgrid(jnp.arange(n, dtype=jnp.int32), jnp.arange(n, dtype=jnp.int32),
                                       indexing="ij"), axis=-1).reshape(n * n, 2)   # (a, b), b inner

@@ -19,9 +19,9 @@
 
 The release samples the local windows with ``grid_sample`` at integer pixel positions; here they
 are integer shifts of a zero-padded ``f1`` (the same values, without interpolation round-off).
-Correlations of the local matchers are elementwise products summed over C; the global ones use
-``einsum`` with ``precision`` (default: JAX's default matmul precision, which may be TF32 on
-GPUs; pass ``jax.lax.Precision.HIGHEST`` or set ``jax.default_matmul_precision`` for parity).
+Correlations of the local matchers are per-pixel dot products at full precision; the global
+ones use ``einsum`` with ``precision`` (default: JAX's default matmul precision, which may be TF32
+on GPUs; pass ``jax.lax.Precision.HIGHEST`` or set ``jax.default_matmul_precision`` for parity).
 All functions are pure and usable inside ``jax.jit``, ``jax.grad`` and ``jax.checkpoint``.
 """
 from __future__ import annotations
@@ -147,15 +147,26 @@ def global_1d(f0: jax.Array, f1: jax.Array, *, radius=None, chunk_size: int | No
 
 def _window_correlation(f0, f1, offsets):
     """``corr[..., k] = f0 . f1(p + offsets[k]) / sqrt(C)`` for static integer ``(dx, dy)`` offsets,
-    zeros where the shifted position is outside the image. Returns ``(B, H, W, K)``."""
+    zeros where the shifted position is outside the image. Returns ``(B, H, W, K)``.
+
+    A sequential loop (``lax.map``, each step rematerialised in the backward pass) over the
+    offsets: one shifted feature map alive at a time, in the forward and the backward pass."""
     b, h, w, c = f0.shape
-    rx = max(abs(int(dx)) for dx, _ in offsets)
-    ry = max(abs(int(dy)) for _, dy in offsets)
+    offsets = np.asarray(offsets, dtype=np.int32)
+    rx = int(np.abs(offsets[:, 0]).max())
+    ry = int(np.abs(offsets[:, 1]).max())
     padded = jnp.pad(f1, ((0, 0), (ry, ry), (rx, rx), (0, 0)))
     scale = jnp.asarray(math.sqrt(c), f0.dtype)
-    cols = [jnp.sum(f0 * padded[:, ry + dy:ry + dy + h, rx + dx:rx + dx + w, :], axis=-1)
-            for dx, dy in offsets]
-    return jnp.stack(cols, axis=-1) / scale
+
+    @jax.checkpoint
+    def one(off):                                                     # -> (B, H, W)
+        zero = jnp.zeros((), jnp.int32)
+        shifted = jax.lax.dynamic_slice(padded, (zero, ry + off[1], rx + off[0], zero), (b, h, w, c))
+        # a dot over C (multiply-then-sum with a fused slice is very slow on XLA:CPU)
+        return jnp.einsum("bhwc,bhwc->bhw", f0, shifted, precision=jax.lax.Precision.HIGHEST)
+
+    corr = jax.lax.map(one, jnp.asarray(offsets))                     # (K, B, H, W)
+    return jnp.moveaxis(corr, 0, -1) / scale
 
 
 def _local_softmax(f0, f1, offsets):
@@ -168,7 +179,7 @@ def _local_softmax(f0, f1, offsets):
     tx = xs[..., None] + offsets[:, 0]                                   # (H, W, K)
     ty = ys[..., None] + offsets[:, 1]
     valid = jnp.asarray((tx >= 0) & (tx < w) & (ty >= 0) & (ty < h))
-    corr = _window_correlation(f0, f1, [tuple(o) for o in offsets])
+    corr = _window_correlation(f0, f1, offsets)
     corr = jnp.where(valid, corr, jnp.asarray(_MASKED, dtype))
     prob = jax.nn.softmax(corr, axis=-1)                                 # (B, H, W, K)
     target = jnp.stack([jnp.asarray(tx, dtype), jnp.asarray(ty, dtype)], axis=-1)  # (H, W, K, 2)
