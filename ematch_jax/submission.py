@@ -57,38 +57,17 @@ def png_name(file_index: int) -> str:
 # --------------------------------------------------------------------------------------------------
 # What the benchmark expects
 # --------------------------------------------------------------------------------------------------
-def read_file_indices(csv_path: str | os.PathLike) -> list[int]:
-    """``file_index`` column (the last one) of a DSEC test-timestamp CSV, in file order.
+def read_file_indices(csv_path: str | os.PathLike, task: str) -> list[int]:
+    """``file_index`` column of a DSEC test-timestamp CSV, in file order.
 
     Flow CSVs hold ``from_timestamp_us, to_timestamp_us, file_index``, disparity CSVs
-    ``timestamp_us, file_index``; header lines (``#`` comments or column names) are skipped.
+    ``timestamp_us, file_index`` (read by :func:`ematch_jax.data.timestamps.read_test_csv`).
     Raises :class:`DataError` naming the file on a malformed row or a duplicate index.
     """
+    from ematch_jax.data.timestamps import read_test_csv
+
     path = Path(csv_path)
-    try:
-        lines = path.read_text().splitlines()
-    except OSError as e:
-        raise DataError(f"{path}: cannot read ({e})") from e
-    indices: list[int] = []
-    ncols = None
-    for lineno, line in enumerate(lines, 1):
-        line = line.strip()
-        if not line or line.startswith("#"):
-            continue
-        cells = [c.strip() for c in line.split(",")]
-        if not all(re.fullmatch(r"-?\d+", c) for c in cells):
-            if not indices and not any(re.fullmatch(r"-?\d+", c) for c in cells):
-                continue  # a header line of column names
-            raise DataError(f"{path}:{lineno}: expected comma-separated integers, got {line!r}")
-        if ncols is not None and len(cells) != ncols:
-            raise DataError(f"{path}:{lineno}: {len(cells)} columns, earlier rows have {ncols}")
-        ncols = len(cells)
-        if ncols < 2:
-            raise DataError(f"{path}:{lineno}: expected timestamp(s) and a file_index, got {line!r}")
-        idx = int(cells[-1])
-        if idx < 0:
-            raise DataError(f"{path}:{lineno}: negative file_index {idx}")
-        indices.append(idx)
+    indices = [int(i) for i in read_test_csv(path, task)[:, -1]]
     if len(set(indices)) != len(indices):
         dup = sorted({i for i in indices if indices.count(i) > 1})
         raise DataError(f"{path}: duplicate file_index values {dup[:10]}")
@@ -104,7 +83,7 @@ def expected_files(data_root: str | os.PathLike, task: str) -> dict[str, list[in
     csvs = sorted(p for p in csv_dir.iterdir() if p.suffix == ".csv" and p.is_file())
     if not csvs:
         raise DataError(f"{csv_dir}: no <sequence>.csv files")
-    return {p.stem: read_file_indices(p) for p in csvs}
+    return {p.stem: read_file_indices(p, task) for p in csvs}
 
 
 def _png_header_size(path: Path) -> tuple[int, int] | None:

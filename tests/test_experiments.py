@@ -57,3 +57,156 @@ def test_opencv_baselines_recover_known_shifts():
         f = fn(v0[None], v1[None])[0]
         assert f.shape == (h, w, 2)
         np.testing.assert_allclose(np.median(f[10:-10, 10:-10], axis=(0, 1)), [3, 2], atol=0.3)
+
+
+# --------------------------------------------------------------------------------------------------
+# the scripts end to end on tiny synthetic data
+# --------------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def tiny_data(tmp_path_factory):
+    from ematch_jax.data.synth import write_dataset
+
+    root = tmp_path_factory.mktemp("synth") / "data"
+    write_dataset(root, sequences=2, seed=3, height=64, width=96, duration_s=0.6, test_sequences=1)
+    return root
+
+
+def test_baselines_end_to_end(tiny_data, tmp_path):
+    import json
+
+    from ematch_jax.data.dsec import DSECDisparity, DSECFlow
+
+    out = tmp_path / "baselines"
+    assert baselines.main(["--data", str(tiny_data), "--split", "val", "--out", str(out), "--quiet"]) == 0
+    doc = json.loads((out / "baselines.json").read_text())
+    md = (out / "baselines.md").read_text()
+    assert "| method | EPE | 1PE | 2PE | 3PE | AE |" in md and "| method | MAE | 1PE | 2PE | RMSE |" in md
+    flow_rows = {r["name"]: r for r in doc["tasks"]["flow"]["rows"]}
+    disp_rows = doc["tasks"]["disparity"]["rows"]
+    # zero flow's EPE is the mean ground-truth magnitude over valid pixels (pooled)
+    ds = DSECFlow(tiny_data, "val")
+    mags = np.concatenate([np.linalg.norm(it["flow"], axis=-1)[it["valid"]] for it in (ds[i] for i in range(len(ds)))])
+    epe = flow_rows["zero flow"]["result"]["overall"]["pooled"]["EPE"]
+    np.testing.assert_allclose(epe, mags.mean(), rtol=1e-5)
+    # the oracle constant is the split's own median: its MAE is no worse than the train median's
+    names = [r["name"] for r in disp_rows]
+    assert any(n.startswith("best constant (train") for n in names), names
+    oracle = next(r for r in disp_rows if r.get("oracle"))
+    train_c = next(r for r in disp_rows if r["name"].startswith("best constant (train"))
+    mae = lambda r: r["result"]["overall"]["pooled"]["MAE"]  # noqa: E731
+    assert mae(oracle) <= mae(train_c) + 1e-9
+    dd = DSECDisparity(tiny_data, "val")
+    vals = np.concatenate([it["disparity"][it["valid"]] for it in (dd[i] for i in range(len(dd)))])
+    np.testing.assert_allclose(mae(oracle), np.abs(vals - oracle["value"]).mean(), rtol=1e-5)
+    if HAVE_CV2:
+        assert {"DIS (event count)", "DIS (time surface)", "Farneback (event count)"} <= set(flow_rows)
+        sgbm = next(r for r in disp_rows if r["name"] == "SGBM (event count)")
+        assert np.isfinite(mae(sgbm))
+    else:
+        assert any("cv2 not installed" in n for n in doc["notes"])
+
+
+def test_generalisation_transforms_and_study(tiny_data, tmp_path):
+    """The wrapper reproduces the reader's voxels for 'original' and thins the events otherwise; the
+    study runs a real (freshly initialised, flow-only, reduced tiny) model directory end to end."""
+    import json
+
+    from flax import nnx
+
+    import generalisation as gen
+    from ematch_jax.checkpoint import save_model
+    from ematch_jax.data.dsec import DSECDisparity, DSECFlow
+    from ematch_jax.model import EMatch, get_config
+
+    for cls in (DSECFlow, DSECDisparity):
+        base = cls(tiny_data, "val")
+        ref = base[1]
+        same = gen.EventTransformDataset(base, gen.condition_transform("original"))[1]
+        np.testing.assert_array_equal(same["v0"], ref["v0"])
+        np.testing.assert_array_equal(same["v1"], ref["v1"])
+        key = "flow" if cls is DSECFlow else "disparity"
+        np.testing.assert_array_equal(same[key], ref[key])
+        if cls is DSECDisparity:
+            continue  # same code path; thinning is checked on flow (saves voxel compiles)
+        for cond in ("dt/10", "1/16 events"):
+            thin = gen.EventTransformDataset(base, gen.condition_transform(cond, base.dt_us))[1]
+            assert 0 < np.count_nonzero(thin["v0"]) < np.count_nonzero(ref["v0"])
+            np.testing.assert_array_equal(thin["valid"], ref["valid"])
+    with pytest.raises(ValueError, match="unknown condition"):
+        gen.condition_transform("dt*3")
+
+    # a small graph keeps the compile short; the study does not depend on the architecture
+    cfg = get_config("tiny", tasks=("flow",), use_sca=False, use_refinement=False)
+    model_dir = tmp_path / "model"
+    save_model(model_dir, cfg, nnx.state(EMatch(cfg, rngs=nnx.Rngs(0))))
+    out = tmp_path / "gen"
+    assert gen.main(["--data", str(tiny_data), "--split", "val", "--checkpoint", f"tiny={model_dir}",
+                     "--max-samples", "2", "--out", str(out), "--quiet"]) == 0
+    doc = json.loads((out / "generalisation.json").read_text())
+    assert [(r["checkpoint"], r["task"], r["condition"]) for r in doc["results"]] == [
+        ("tiny", "flow", c) for c in gen.CONDITIONS]
+    epes = [r["result"]["overall"]["pooled"]["EPE"] for r in doc["results"]]
+    assert all(np.isfinite(epes)) and len(set(epes)) == 3  # the inputs really differ
+    assert (out / "generalisation.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "tiny / dt/10" in (out / "generalisation.md").read_text()
+
+
+def test_ablations_end_to_end(tiny_data, tmp_path, monkeypatch, capsys):
+    """Every variant's training command is accepted by the real train CLI and sets its switch; the
+    study (training stubbed by a freshly initialised export of the variant's config, evaluation by a
+    zero predictor, to stay within seconds) writes its table and resumes from per-variant results."""
+    import json
+
+    from flax import nnx
+
+    import ablations
+    from ematch_jax import evaluation
+    from ematch_jax.checkpoint import save_model
+    from ematch_jax.cli import main as cli_main
+    from ematch_jax.model import EMatch, get_config
+    from ematch_jax.train.recipes import parse_value
+
+    for name, (_, overrides) in ablations.VARIANTS.items():
+        cmd = ablations.train_command(tiny_data, tmp_path / name, overrides, steps=2, recipe="tiny",
+                                      extra_sets=list(ablations.BASE_SETS), batch_size=2)
+        assert cli_main(cmd[3:] + ["--print-config"]) == 0
+        printed = json.loads(capsys.readouterr().out)
+        for k, v in overrides.items():
+            assert printed["model"][k] == v, (name, k)
+        assert printed["train"]["steps"] == 2 and printed["train"]["val_every"] == 0
+
+    trained = []
+
+    def fake_train(cmd, log_path):
+        workdir = Path(cmd[cmd.index("--workdir") + 1])
+        sets = dict(s.split("=", 1) for s in (cmd[i + 1] for i, a in enumerate(cmd) if a == "--set"))
+        model = {k[6:]: parse_value(v) for k, v in sets.items() if k.startswith("model.")}
+        cfg = get_config("tiny", **model)
+        save_model(workdir / "export" / "last", cfg, nnx.state(EMatch(cfg, rngs=nnx.Rngs(0))))
+        log_path.write_text("stub\n")
+        trained.append(workdir.parent.name)
+        return 0
+
+    class _Cfg:
+        bins = 15
+
+    def fake_predictor(model_dir, task, x64=False):
+        zero = evaluation.zero_flow_predictor() if task == "flow" else evaluation.constant_disparity_predictor(1.0)
+        return zero, type("P", (), {"cfg": _Cfg})()
+
+    monkeypatch.setattr(ablations, "train_variant", fake_train)
+    monkeypatch.setattr(evaluation, "checkpoint_predictor", fake_predictor)
+    args = ["--data", str(tiny_data), "--out", str(tmp_path / "abl"), "--variants", "baseline,wo_sca",
+            "--steps", "1", "--quiet"]
+    assert ablations.main(args) == 0
+    doc = json.loads((tmp_path / "abl" / "ablations.json").read_text())
+    rows = {r["name"]: r for r in doc["rows"]}
+    assert list(rows) == ["baseline", "wo_sca"] and trained == ["baseline", "wo_sca"]
+    assert rows["wo_sca"]["params"] < rows["baseline"]["params"]
+    assert "--set" in rows["wo_sca"]["command"] and "model.use_sca=false" in rows["wo_sca"]["command"]
+    md = (tmp_path / "abl" / "ablations.md").read_text()
+    assert "| Baseline |" in md and "| w/o SCA |" in md and "flow EPE" in md
+    # a rerun reuses the finished variants
+    assert ablations.main(args) == 0 and trained == ["baseline", "wo_sca"]
+    with pytest.raises(SystemExit):
+        ablations.main(["--out", str(tmp_path / "x"), "--variants", "wo_everything"])

@@ -75,15 +75,15 @@ def test_read_file_indices_and_expected(tmp_path):
     assert png_name(80) == "000080.png"
     bad = tmp_path / "bad.csv"
     bad.write_text("# a, b\n1, 2\n3, x\n")
-    with pytest.raises(DataError, match="bad.csv:3"):
-        read_file_indices(bad)
+    with pytest.raises(DataError, match="bad.csv"):
+        read_file_indices(bad, "disparity")
     dup = tmp_path / "dup.csv"
-    dup.write_text("1, 2\n3, 2\n")
+    dup.write_text("# t, i\n1, 2\n3, 2\n")
     with pytest.raises(DataError, match="duplicate"):
-        read_file_indices(dup)
+        read_file_indices(dup, "disparity")
     header = tmp_path / "header.csv"
-    header.write_text("timestamp_us, file_index\n10, 4\n")
-    assert read_file_indices(header) == [4]
+    header.write_text("from_timestamp_us, to_timestamp_us, file_index\n10, 20, 4\n30, 40, 6\n")
+    assert read_file_indices(header, "flow") == [4, 6]
     with pytest.raises(DataError, match="test timestamps not found"):
         expected_files(tmp_path / "nowhere", "flow")
 
