@@ -253,3 +253,48 @@ def test_check_submission_cli(tmp_path, capsys):
     # a wrong --data is a clear error, not a traceback
     assert main(["check-submission", str(sub), "--data", str(tmp_path), "--task", "disparity"]) == 1
     assert "test timestamps not found" in capsys.readouterr().err
+
+
+def test_submit_cli_on_synthetic_test_split(tmp_path, monkeypatch, capsys):
+    """``submit`` reads the test split, writes a zip the checker accepts, and resumes a folder run.
+    The predictor is stubbed (the model itself is tested elsewhere) so this stays fast."""
+    from ematch_jax import inference
+    from ematch_jax.cli import main
+    from ematch_jax.data.synth import write_dataset
+
+    root = tmp_path / "data"
+    write_dataset(root, sequences=1, seed=1, height=64, width=96, duration_s=0.6, test_sequences=2)
+    seen = []
+
+    class FakePredictor:
+        cfg = type("Cfg", (), {"bins": 15, "tasks": ("flow", "disparity")})()
+
+        def __call__(self, v0, v1, *, task):
+            seen.append((task, v0.shape))
+            b, h, w, _ = v0.shape
+            return {"flow": np.full((b, h, w, 2), 1.5, np.float32)} if task == "flow" else \
+                {"disparity": np.full((b, h, w), 4.25, np.float32)}
+
+    monkeypatch.setattr(inference.Predictor, "from_checkpoint", classmethod(lambda cls, p, x64=False: FakePredictor()))
+    z = tmp_path / "out" / "flow.zip"
+    assert main(["submit", "--checkpoint", "unused", "--data", str(root), "--task", "flow", "--out", str(z),
+                 "--quiet"]) == 0
+    assert "OK" in capsys.readouterr().out
+    assert check_submission(z, root, "flow").ok and not (tmp_path / "out" / "flow.parts").exists()
+    assert seen and all(s == ("flow", (1, 64, 96, 15)) for s in seen)
+    with zipfile.ZipFile(z) as zf:
+        name = next(n for n in zf.namelist() if n.endswith(".png"))
+        (tmp_path / "one.png").write_bytes(zf.read(name))
+    flow, valid = read_flow_png(tmp_path / "one.png")
+    assert np.all(flow == 1.5) and valid.all()
+
+    folder = tmp_path / "disp"
+    assert main(["submit", "--checkpoint", "unused", "--data", str(root), "--task", "disparity", "--out",
+                 str(folder), "--quiet"]) == 0
+    n = len(seen)
+    assert main(["submit", "--checkpoint", "unused", "--data", str(root), "--task", "disparity", "--out",
+                 str(folder), "--quiet"]) == 0
+    assert len(seen) == n  # everything already there: nothing recomputed
+    assert "0 PNGs written" in capsys.readouterr().out
+    d, _ = read_disparity_png(next(folder.rglob("*.png")))
+    assert np.all(d == 4.25)
