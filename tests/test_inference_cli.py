@@ -55,24 +55,33 @@ def test_predictor_pads_crops_and_caches(tiny_dir):
             v0, v1, task="flow")
 
 
-def test_predict_voxels_cli(tiny_dir, tmp_path, capsys):
+def test_predict_voxels_cli_x64(tiny_dir, tmp_path, capsys):
+    import jax
+
+    from ematch_jax.inference import Predictor
+    from ematch_jax.model import get_config
+
     v0, v1 = _voxels((1, 40, 50, 15), seed=1)
     src = tmp_path / "in.npz"
     np.savez(src, v0=v0, v1=v1)
     out = tmp_path / "out.npz"
     assert main(["predict", "--checkpoint", str(tiny_dir), "--task", "disparity", "--voxels", str(src),
-                 "--out", str(out), "--all-predictions"]) == 0
+                 "--out", str(out), "--all-predictions", "--x64"]) == 0
+    assert not jax.config.jax_enable_x64  # float64 only inside the predictor
     with np.load(out) as z:
         assert sorted(z.files) == ["disparity", "preds"]
         d, preds = z["disparity"], z["preds"]
-    from ematch_jax.model import get_config
-
     n = get_config("tiny").num_predictions
     assert d.shape == (1, 40, 50) and preds.shape == (n, 1, 40, 50)
+    assert d.dtype == preds.dtype == np.float64
     np.testing.assert_array_equal(preds[-1], d)
     assert (d >= 0).all() and np.isfinite(preds).all()
     assert "disparity (1, 40, 50)" in capsys.readouterr().out
     assert sorted(p.name for p in tmp_path.iterdir()) == ["in.npz", "out.npz"]  # no temporaries left
+    # the float32 inference output agrees with the float64 run
+    d32 = Predictor.from_checkpoint(tiny_dir)(v0, v1, task="disparity")["disparity"]
+    assert d32.dtype == np.float32
+    np.testing.assert_allclose(d32, d, atol=1e-3)
 
 
 @pytest.mark.parametrize(

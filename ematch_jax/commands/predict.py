@@ -155,10 +155,8 @@ def run_voxels(args) -> int:
 
 def run(args) -> int:
     mode = _mode(args)
-    if args.x64:
-        import jax
-
-        jax.config.update("jax_enable_x64", True)
+    # --x64: the Predictor runs its model inside jax.enable_x64(True) (scoped, so that an in-process
+    # caller such as a test suite is left in float32)
     if mode == "voxels":
         return run_voxels(args)
     from ematch_jax import predict_dsec
