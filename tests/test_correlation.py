@@ -9,6 +9,10 @@ from jax.test_util import check_grads
 from ematch_jax.correlation import METHODS, all_pairs_correlation, local_correlation_lookup, lookup_from_volume
 from ematch_jax.warp import bilinear_sample
 
+lookup = jax.jit(local_correlation_lookup, static_argnames=("radius", "method"))
+volume_lookup = jax.jit(lambda f0, f1, c, radius: lookup_from_volume(all_pairs_correlation(f0, f1), c, radius),
+                        static_argnums=3)
+
 
 def inputs(b=2, h=4, w=5, c=3, seed=0, spread=7.0, special=True):
     rng = np.random.default_rng(seed)
@@ -29,10 +33,10 @@ def test_lookup_equals_volume_lookup(method):
     f0, f1, coords = inputs()
     with jax.enable_x64(True):
         a0, a1, c = jnp.asarray(f0), jnp.asarray(f1), jnp.asarray(coords)
-        out = local_correlation_lookup(a0, a1, c, 2, method=method)
+        out = lookup(a0, a1, c, radius=2, method=method)
         chex.assert_shape(out, (2, 4, 5, 25))
         chex.assert_type(out, jnp.float64)
-        ref = lookup_from_volume(all_pairs_correlation(a0, a1), c, 2)
+        ref = volume_lookup(a0, a1, c, 2)
         np.testing.assert_allclose(out, ref, rtol=0, atol=1e-12)
         np.testing.assert_array_equal(out[0, 0, 3], 0.0)
 
@@ -41,10 +45,10 @@ def test_lookup_radius4_default_and_float32():
     f0, f1, coords = inputs(b=1, h=3, w=4, c=5, seed=1)
     with jax.enable_x64(True):
         a0, a1, c = jnp.asarray(f0), jnp.asarray(f1), jnp.asarray(coords)
-        out = local_correlation_lookup(a0, a1, c)
+        out = lookup(a0, a1, c)
         chex.assert_shape(out, (1, 3, 4, 81))
-        np.testing.assert_allclose(out, lookup_from_volume(all_pairs_correlation(a0, a1), c, 4), atol=1e-12)
-    out32 = jax.jit(local_correlation_lookup)(jnp.asarray(f0, jnp.float32), jnp.asarray(f1, jnp.float32),
+        np.testing.assert_allclose(out, volume_lookup(a0, a1, c, 4), atol=1e-12)
+    out32 = lookup(jnp.asarray(f0, jnp.float32), jnp.asarray(f1, jnp.float32),
                                               jnp.asarray(coords, jnp.float32))
     chex.assert_type(out32, jnp.float32)
     np.testing.assert_allclose(out32, out, atol=1e-4)
@@ -56,7 +60,7 @@ def test_channel_order_and_linearity():
     r, k = 2, 5
     f0, f1, coords = inputs(b=1, h=6, w=7, c=4, seed=2, spread=2.0)
     with jax.enable_x64(True):
-        out = np.asarray(local_correlation_lookup(jnp.asarray(f0), jnp.asarray(f1), jnp.asarray(coords), r))
+        out = np.asarray(lookup(jnp.asarray(f0), jnp.asarray(f1), jnp.asarray(coords), radius=r))
         # integer coordinates: plain dot products with the neighbours, by loops
         x, y = 2, 1
         for i in range(k):
@@ -68,7 +72,7 @@ def test_channel_order_and_linearity():
         for i in range(k):
             for j in range(k):
                 pts = coords + np.array([i - r, j - r], float)
-                s = np.asarray(bilinear_sample(jnp.asarray(f1), jnp.asarray(pts)))
+                s = np.asarray(jax.jit(bilinear_sample)(jnp.asarray(f1), jnp.asarray(pts)))
                 np.testing.assert_allclose(out[..., i * k + j], (f0 * s).sum(-1) / 2.0, atol=1e-12)
 
 

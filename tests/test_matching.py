@@ -72,7 +72,7 @@ def test_matchers_match_loops():
                           ("global_1d", global_1d_loops(f0, f1)),
                           ("local_2d", local_loops(f0, f1, offsets2)),
                           ("local_1d", -local_loops(f0, f1, [(dx, 0) for dx in (-1, 0, 1)])[..., :1])]:
-            out = get_matcher(name)(a0, a1, radius=1)
+            out = jax.jit(lambda x, y: get_matcher(name)(x, y, radius=1))(a0, a1)
             chex.assert_shape(out, (2, 3, 5, ref.shape[-1]))
             chex.assert_type(out, jnp.float64)
             np.testing.assert_allclose(out, ref, atol=1e-12, err_msg=name)
@@ -90,15 +90,15 @@ def test_recovers_a_known_shift():
     with jax.enable_x64(True):
         f1 = sharp((1, 6, 8, 64))
         f0 = np.roll(f1, shift=(-1, 2), axis=(1, 2))      # f0(y, x) = f1(y + 1, x - 2): flow (-2, +1)
-        flow = global_2d(jnp.asarray(f0), jnp.asarray(f1))
+        flow = jax.jit(global_2d)(jnp.asarray(f0), jnp.asarray(f1))
         np.testing.assert_allclose(flow[0, :5, 2:], np.broadcast_to([-2.0, 1.0], (5, 6, 2)), atol=1e-6)
-        res = local_2d(jnp.asarray(f0), jnp.asarray(f1), radius=2)
+        res = jax.jit(lambda x, y: local_2d(x, y, radius=2))(jnp.asarray(f0), jnp.asarray(f1))
         np.testing.assert_allclose(res[0, :5, 2:], np.broadcast_to([-2.0, 1.0], (5, 6, 2)), atol=1e-6)
         left = sharp((1, 3, 8, 64))
         right = np.roll(left, shift=-3, axis=2)            # right(x) = left(x + 3): disparity 3
-        d = global_1d(jnp.asarray(left), jnp.asarray(right))
+        d = jax.jit(global_1d)(jnp.asarray(left), jnp.asarray(right))
         np.testing.assert_allclose(d[0, :, 3:, 0], 3.0, atol=1e-6)
-        d = local_1d(jnp.asarray(left), jnp.asarray(right), radius=4)
+        d = jax.jit(lambda x, y: local_1d(x, y, radius=4))(jnp.asarray(left), jnp.asarray(right))
         np.testing.assert_allclose(d[0, :, 3:, 0], 3.0, atol=1e-6)
 
 

@@ -26,11 +26,11 @@ def encoding_loops(h, w, f, temperature=10000):
 
 def test_encoding_matches_loops():
     with jax.enable_x64(True):
-        pe = sine_position_encoding(3, 5, num_pos_feats=8, dtype=jnp.float64)
+        pe = jax.jit(lambda: sine_position_encoding(3, 5, num_pos_feats=8, dtype=jnp.float64))()
         chex.assert_shape(pe, (3, 5, 16))
         chex.assert_type(pe, jnp.float64)
         np.testing.assert_allclose(pe, encoding_loops(3, 5, 8), atol=1e-12)
-    pe32 = sine_position_encoding(4, 6)
+    pe32 = jax.jit(lambda: sine_position_encoding(4, 6))()
     chex.assert_shape(pe32, (4, 6, 128))
     chex.assert_type(pe32, jnp.float32)
     np.testing.assert_allclose(pe32, encoding_loops(4, 6, 64), atol=2e-6)
@@ -44,7 +44,7 @@ def test_add_position_windows(splits):
     rng = np.random.default_rng(0)
     with jax.enable_x64(True):
         feat = rng.normal(size=(2, 4, 6, 8))
-        out = add_position(jnp.asarray(feat), splits)
+        out = jax.jit(add_position, static_argnums=1)(jnp.asarray(feat), splits)
         chex.assert_type(out, jnp.float64)
         # the release computes the encoding in float32 even in float64 runs
         pe = np.asarray(encoding_loops(4 // splits, 6 // splits, 4).astype(np.float32), np.float64)
@@ -55,7 +55,7 @@ def test_add_position_windows(splits):
                 np.testing.assert_allclose(out[:, win[0], win[1]] - feat[:, win[0], win[1]],
                                            np.broadcast_to(pe, (2,) + pe.shape),
                                            atol=3e-6)
-        exact = add_position(jnp.asarray(feat), splits, encoding_dtype=jnp.float64)
+        exact = jax.jit(lambda f: add_position(f, splits, encoding_dtype=jnp.float64))(jnp.asarray(feat))
         np.testing.assert_allclose(exact[:, :4 // splits, :6 // splits] - feat[:, :4 // splits, :6 // splits],
                                    np.broadcast_to(encoding_loops(4 // splits, 6 // splits, 4), (2, 4 // splits, 6 // splits, 8)),
                                    atol=1e-12)
