@@ -326,6 +326,7 @@ def train(
     best_step = meta.get("best_step")
 
     # ---- data
+    t_data = time.perf_counter()
     loaders, val_sets = {}, {}
     for i, task in enumerate(cfg.tasks):
         ds = data_fn(cfg, task, "train")
@@ -339,6 +340,7 @@ def train(
             except DataError as e:
                 _say(main, f"no {task} validation ({e}); validation skipped")
     validator = make_validator(graphdef, model_cfg, apply_fn) if val_sets else None
+    t_data = time.perf_counter() - t_data
 
     def run_validation(step):
         nonlocal best_score, best_step
@@ -381,7 +383,7 @@ def train(
     samples_done = 0
     exports = {}
     step = start
-    setup_s = time.perf_counter() - t_setup
+    timing = {"setup": time.perf_counter() - t_setup - t_data, "data_setup": t_data, "first_step": 0.0, "validation": 0.0, "export": 0.0, "checkpoint": 0.0}
     try:
         while step < cfg.steps and (stop_after is None or step - start < stop_after):
             host = {}
@@ -393,6 +395,9 @@ def train(
             batch = sh.put_batch(host[cfg.tasks[0]], mesh) if len(cfg.tasks) == 1 else {
                 t: sh.put_batch(host[t], mesh) for t in cfg.tasks}
             state, metrics = jitted(state, batch, rng_for(step))
+            if step == start:
+                jax.block_until_ready(metrics)
+                timing["first_step"] = time.perf_counter() - t_loop
             window.append(metrics)
             step += 1
             samples_done += cfg.batch_size * len(cfg.tasks)
@@ -414,15 +419,21 @@ def train(
                 window, t_window = [], time.perf_counter()
             validated = improved = False
             if validator is not None and (step % cfg.val_every == 0 or step == cfg.steps):
+                t0 = time.perf_counter()
                 last_val, improved, host_params = run_validation(step)
                 validated = True
+                timing["validation"] += time.perf_counter() - t0
+                t0 = time.perf_counter()
                 if main:
                     exports["last"] = str(export_model(workdir, "last", model_cfg, host_params, _export_meta(cfg, step, last_val)))
                     if improved:
                         exports["best"] = str(export_model(workdir, "best", model_cfg, host_params, _export_meta(cfg, step, last_val)))
+                timing["export"] += time.perf_counter() - t0
             if step % cfg.ckpt_every == 0 or step == cfg.steps or improved:
+                t0 = time.perf_counter()
                 meta = {"step": step, "best_score": best_score, "best_step": best_step, "mode": cfg.mode}
                 ckpts.save(step, state, meta, best=improved)
+                timing["checkpoint"] += time.perf_counter() - t0
             del validated
     finally:
         bar.close()
@@ -434,7 +445,9 @@ def train(
             close = getattr(ld, "close", None)
             if close:
                 close()
+    t0 = time.perf_counter()
     ckpts.close()
+    timing["checkpoint"] += time.perf_counter() - t0
     elapsed = time.perf_counter() - t_loop
     if step >= cfg.steps and main:
         host_params = _host(state.params)
@@ -454,7 +467,7 @@ def train(
         "best": {"score": best_score, "step": best_step},
         "exports": {**({"best": str(best_dir)} if best_dir.exists() else {}), **exports},
         "seconds": elapsed,
-        "setup_seconds": setup_s,
+        "timing_seconds": timing,
         "samples_per_second": samples_done / max(elapsed, 1e-9),
         "init_from": init_report,
         "skipped_updates": skipped,
