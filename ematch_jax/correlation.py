@@ -21,7 +21,7 @@ import math
 import jax
 import jax.numpy as jnp
 
-from ematch_jax.warp import bilinear_sample
+from ematch_jax.warp import bilinear_sample, coordinate_dtype
 
 __all__ = ["local_correlation_lookup", "all_pairs_correlation", "lookup_from_volume", "METHODS"]
 
@@ -105,7 +105,7 @@ def local_correlation_lookup(f0: jax.Array, f1: jax.Array, coords: jax.Array, ra
     r = int(radius)
     if r < 0:
         raise ValueError(f"local_correlation_lookup: radius must be >= 0, got {radius}")
-    coords = coords.astype(f0.dtype)
+    coords = coords.astype(coordinate_dtype(coords.dtype, f0.dtype))   # at least float32
     x = coords[..., 0]
     y = coords[..., 1]
     x0 = jnp.floor(x)
@@ -114,10 +114,11 @@ def local_correlation_lookup(f0: jax.Array, f1: jax.Array, coords: jax.Array, ra
     # grid_sample's weights for the sample at (x + i - r, y + j - r), the same for every (i, j).
     x1 = x0 + 1
     y1 = y0 + 1
-    w_nw = ((x1 - x) * (y1 - y))[..., None, None]
-    w_ne = ((x - x0) * (y1 - y))[..., None, None]
-    w_sw = ((x1 - x) * (y - y0))[..., None, None]
-    w_se = ((x - x0) * (y - y0))[..., None, None]
+    dt = f0.dtype
+    w_nw = ((x1 - x) * (y1 - y)).astype(dt)[..., None, None]
+    w_ne = ((x - x0) * (y1 - y)).astype(dt)[..., None, None]
+    w_sw = ((x1 - x) * (y - y0)).astype(dt)[..., None, None]
+    w_se = ((x - x0) * (y - y0)).astype(dt)[..., None, None]
     k = 2 * r + 1
     out = (corr[..., :k, :k] * w_nw + corr[..., 1:, :k] * w_ne
            + corr[..., :k, 1:] * w_sw + corr[..., 1:, 1:] * w_se)          # (B, H, W, i, j)

@@ -22,6 +22,8 @@ are integer shifts of a zero-padded ``f1`` (the same values, without interpolati
 Correlations of the local matchers are per-pixel dot products at full precision; the global
 ones use ``einsum`` with ``precision`` (default: JAX's default matmul precision, which may be TF32
 on GPUs; pass ``jax.lax.Precision.HIGHEST`` or set ``jax.default_matmul_precision`` for parity).
+Scores, softmax and results are computed in float32 or wider (``promote_types(dtype, float32)``),
+so bfloat16 features still give pixel-accurate coordinates; float64 stays float64.
 All functions are pure and usable inside ``jax.jit``, ``jax.grad`` and ``jax.checkpoint``.
 """
 from __future__ import annotations
@@ -34,7 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 
 __all__ = ["global_2d", "global_1d", "local_2d", "local_1d", "MATCHERS", "get_matcher",
-           "AUTO_CHUNK_ELEMENTS"]
+           "AUTO_CHUNK_ELEMENTS", "window_offsets_2d"]
 
 # Score matrices with more elements than this (per batch element) are computed in chunks.
 AUTO_CHUNK_ELEMENTS = 1 << 25
@@ -42,8 +44,10 @@ _MASKED = -1e9
 
 
 def _check(f0, f1, name):
+    """Validate shapes; return the dtype of the scores, softmax and result: float32 or wider."""
     if f0.ndim != 4 or f0.shape != f1.shape:
         raise ValueError(f"{name}: need f0 and f1 of the same shape (B, H, W, C), got {f0.shape} and {f1.shape}")
+    return jnp.promote_types(jnp.promote_types(f0.dtype, f1.dtype), jnp.float32)
 
 
 def _auto_chunk(n_queries: int, n_targets: int, chunk_size):
@@ -88,10 +92,9 @@ def global_2d(f0: jax.Array, f1: jax.Array, *, radius=None, chunk_size: int | No
     Returns:
       ``(B, H, W, 2)`` flow ``(u, v)`` in pixels.
     """
-    _check(f0, f1, "global_2d")
+    dtype = _check(f0, f1, "global_2d")
     b, h, w, c = f0.shape
     n = h * w
-    dtype = f0.dtype
     q = f0.reshape(b, n, c)
     k = f1.reshape(b, n, c)
     grid = jnp.stack(jnp.meshgrid(jnp.arange(w, dtype=dtype), jnp.arange(h, dtype=dtype),
@@ -99,7 +102,7 @@ def global_2d(f0: jax.Array, f1: jax.Array, *, radius=None, chunk_size: int | No
     scale = jnp.asarray(math.sqrt(c), dtype)
 
     def expected(qc):                                          # (B, m, C) -> (B, m, 2)
-        corr = jnp.einsum("bmc,bnc->bmn", qc, k, precision=precision) / scale
+        corr = jnp.einsum("bmc,bnc->bmn", qc, k, precision=precision, preferred_element_type=dtype) / scale
         prob = jax.nn.softmax(corr, axis=-1)
         return jnp.einsum("bmn,nd->bmd", prob, grid, precision=precision)
 
@@ -122,16 +125,15 @@ def global_1d(f0: jax.Array, f1: jax.Array, *, radius=None, chunk_size: int | No
     Returns:
       ``(B, H, W, 1)`` disparity ``>= 0`` (up to round-off) in pixels.
     """
-    _check(f0, f1, "global_1d")
+    dtype = _check(f0, f1, "global_1d")
     b, h, w, c = f0.shape
-    dtype = f0.dtype
     xs = jnp.arange(w, dtype=dtype)
     allowed = jnp.asarray(np.tril(np.ones((w, w), dtype=bool)))   # [x, x'] allowed iff x' <= x
     scale = jnp.asarray(math.sqrt(c), dtype)
 
     def rows(pair):                                              # (B, m, W, C) x2 -> (B, m, W)
         r0, r1 = pair
-        corr = jnp.einsum("bhwc,bhvc->bhwv", r0, r1, precision=precision) / scale
+        corr = jnp.einsum("bhwc,bhvc->bhwv", r0, r1, precision=precision, preferred_element_type=dtype) / scale
         corr = jnp.where(allowed, corr, jnp.asarray(_MASKED, dtype))
         prob = jax.nn.softmax(corr, axis=-1)
         return jnp.sum(prob * xs, axis=-1)
@@ -145,7 +147,7 @@ def global_1d(f0: jax.Array, f1: jax.Array, *, radius=None, chunk_size: int | No
     return (xs - corresp)[..., None]
 
 
-def _window_correlation(f0, f1, offsets):
+def _window_correlation(f0, f1, offsets, dtype):
     """``corr[..., k] = f0 . f1(p + offsets[k]) / sqrt(C)`` for static integer ``(dx, dy)`` offsets,
     zeros where the shifted position is outside the image. Returns ``(B, H, W, K)``.
 
@@ -156,30 +158,30 @@ def _window_correlation(f0, f1, offsets):
     rx = int(np.abs(offsets[:, 0]).max())
     ry = int(np.abs(offsets[:, 1]).max())
     padded = jnp.pad(f1, ((0, 0), (ry, ry), (rx, rx), (0, 0)))
-    scale = jnp.asarray(math.sqrt(c), f0.dtype)
+    scale = jnp.asarray(math.sqrt(c), dtype)
 
     @jax.checkpoint
     def one(off):                                                     # -> (B, H, W)
         zero = jnp.zeros((), jnp.int32)
         shifted = jax.lax.dynamic_slice(padded, (zero, ry + off[1], rx + off[0], zero), (b, h, w, c))
         # a dot over C (multiply-then-sum with a fused slice is very slow on XLA:CPU)
-        return jnp.einsum("bhwc,bhwc->bhw", f0, shifted, precision=jax.lax.Precision.HIGHEST)
+        return jnp.einsum("bhwc,bhwc->bhw", f0, shifted, precision=jax.lax.Precision.HIGHEST,
+                          preferred_element_type=dtype)
 
     corr = jax.lax.map(one, jnp.asarray(offsets))                     # (K, B, H, W)
     return jnp.moveaxis(corr, 0, -1) / scale
 
 
-def _local_softmax(f0, f1, offsets):
+def _local_softmax(f0, f1, offsets, dtype):
     """Masked softmax over static integer offsets ``(K, 2)``; returns the expected target
     coordinate minus own coordinate ``(B, H, W, 2)`` (the release's formula)."""
     b, h, w, c = f0.shape
-    dtype = f0.dtype
     offsets = np.asarray(offsets, dtype=np.int64)
     ys, xs = np.meshgrid(np.arange(h), np.arange(w), indexing="ij")
     tx = xs[..., None] + offsets[:, 0]                                   # (H, W, K)
     ty = ys[..., None] + offsets[:, 1]
     valid = jnp.asarray((tx >= 0) & (tx < w) & (ty >= 0) & (ty < h))
-    corr = _window_correlation(f0, f1, offsets)
+    corr = _window_correlation(f0, f1, offsets, dtype)
     corr = jnp.where(valid, corr, jnp.asarray(_MASKED, dtype))
     prob = jax.nn.softmax(corr, axis=-1)                                 # (B, H, W, K)
     target = jnp.stack([jnp.asarray(tx, dtype), jnp.asarray(ty, dtype)], axis=-1)  # (H, W, K, 2)
@@ -203,10 +205,10 @@ def local_2d(f0: jax.Array, f1: jax.Array, *, radius: int) -> jax.Array:
     Returns:
       ``(B, H, W, 2)`` residual flow in pixels.
     """
-    _check(f0, f1, "local_2d")
+    dtype = _check(f0, f1, "local_2d")
     if radius is None or int(radius) < 1:
         raise ValueError(f"local_2d: radius must be >= 1, got {radius}")
-    return _local_softmax(f0, f1, window_offsets_2d(radius))
+    return _local_softmax(f0, f1, window_offsets_2d(radius), dtype)
 
 
 def local_1d(f0: jax.Array, f1: jax.Array, *, radius: int) -> jax.Array:
@@ -219,12 +221,12 @@ def local_1d(f0: jax.Array, f1: jax.Array, *, radius: int) -> jax.Array:
     Returns:
       ``(B, H, W, 1)`` residual disparity ``-E[dx]`` (positive = leftward match).
     """
-    _check(f0, f1, "local_1d")
+    dtype = _check(f0, f1, "local_1d")
     if radius is None or int(radius) < 1:
         raise ValueError(f"local_1d: radius must be >= 1, got {radius}")
     r = int(radius)
     offsets = np.array([(dx, 0) for dx in range(-r, r + 1)], dtype=np.int64)
-    return -_local_softmax(f0, f1, offsets)[..., :1]
+    return -_local_softmax(f0, f1, offsets, dtype)[..., :1]
 
 
 MATCHERS: dict[str, Callable[..., jax.Array]] = {

@@ -30,6 +30,12 @@ def coords_grid(b: int, h: int, w: int, dtype=jnp.float32) -> jax.Array:
     return jnp.broadcast_to(grid[None], (b, h, w, 2))
 
 
+def coordinate_dtype(coords_dtype, data_dtype):
+    """Dtype for coordinate arithmetic: at least float32 (bfloat16 cannot even hold 150.5), and
+    float64 when either side is float64."""
+    return jnp.promote_types(jnp.promote_types(coords_dtype, jnp.float32), data_dtype)
+
+
 def _corner_taps(coords: jax.Array, height: int, width: int):
     """Flat indices ``(..., 4)`` int32 and weights ``(..., 4)`` of the 4 bilinear neighbours.
 
@@ -65,6 +71,9 @@ def bilinear_sample(img: jax.Array, coords: jax.Array) -> jax.Array:
       img: ``(B, H, W, C)`` floating.
       coords: ``(B, h, w, 2)`` pixel coordinates ``(x, y)`` into ``img`` (any ``h, w``).
 
+    Coordinates are handled in at least float32 (``coordinate_dtype``), the interpolation in
+    ``img``'s dtype.
+
     Returns:
       ``(B, h, w, C)`` of ``img``'s dtype; equal to ``grid_sample(img, 2 * coords / (size - 1) - 1,
       mode='bilinear', padding_mode='zeros', align_corners=True)``.
@@ -76,8 +85,9 @@ def bilinear_sample(img: jax.Array, coords: jax.Array) -> jax.Array:
         raise ValueError(f"bilinear_sample: batch sizes differ, {img.shape} vs {coords.shape}")
     b, height, width, c = img.shape
     _, h, w, _ = coords.shape
-    coords = coords.astype(img.dtype)
+    coords = coords.astype(coordinate_dtype(coords.dtype, img.dtype))
     idx, weights = _corner_taps(coords, height, width)            # (B, h, w, 4)
+    weights = weights.astype(img.dtype)
     flat = img.reshape(b, height * width, c)
     taps = jax.vmap(lambda im, i: im[i])(flat, idx.reshape(b, h * w * 4))  # (B, h*w*4, C)
     taps = taps.reshape(b, h, w, 4, c)
@@ -102,8 +112,9 @@ def warp(feature: jax.Array, displacement: jax.Array) -> jax.Array:
     b, h, w, _ = feature.shape
     if displacement.shape != (b, h, w, 2):
         raise ValueError(f"warp: displacement must be {(b, h, w, 2)}, got {displacement.shape}")
-    grid = coords_grid(b, h, w, dtype=feature.dtype)
-    return bilinear_sample(feature, grid + displacement.astype(feature.dtype))
+    cdt = coordinate_dtype(displacement.dtype, feature.dtype)
+    grid = coords_grid(b, h, w, dtype=cdt)
+    return bilinear_sample(feature, grid + displacement.astype(cdt))
 
 
 def disparity_to_displacement(d: jax.Array) -> jax.Array:

@@ -134,3 +134,15 @@ def test_matcher_gradients():
         got = loss(jax.checkpoint(lambda a, b: global_1d(a, b, chunk_size=2)))(*args)
         for r, g in zip(ref, got):
             np.testing.assert_allclose(g, r, atol=1e-12)
+
+
+def test_bfloat16_features_give_float32_results():
+    f0, f1 = feats((1, 2, 40, 8), seed=4)
+    bf = [jnp.asarray(f, jnp.bfloat16) for f in (f0, f1)]
+    ref = [jnp.asarray(f, jnp.bfloat16).astype(jnp.float32) for f in (f0, f1)]
+    for name in ("global_2d", "local_1d"):
+        fn = jax.jit(lambda a, b, name=name: get_matcher(name)(a, b, radius=4))
+        out = fn(*bf)
+        chex.assert_type(out, jnp.float32)
+        # the same bfloat16 values in float32: only the products' rounding differs
+        np.testing.assert_allclose(out, fn(*ref), atol=0.05)

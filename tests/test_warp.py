@@ -94,3 +94,11 @@ def test_bilinear_sample_gradients():
         check_grads(jax.jit(bilinear_sample), (img, coords), order=1, modes=("fwd", "rev"))
         disp = jnp.asarray(rng.uniform(-1.5, 1.5, size=(1, 3, 4, 2)))
         check_grads(jax.jit(warp), (img, disp), order=1, modes=("fwd", "rev"))
+
+
+def test_bfloat16_image_keeps_float32_coordinates():
+    # bfloat16 cannot represent 150.5 (it would round to 150): the coordinates must stay float32
+    img = jnp.zeros((1, 2, 160, 1), jnp.bfloat16).at[:, :, 151].set(1.0)
+    out = jax.jit(bilinear_sample)(img, jnp.asarray([[[[150.5, 0.0]]]], jnp.float32))
+    chex.assert_type(out, jnp.bfloat16)
+    np.testing.assert_array_equal(np.asarray(out, np.float32).ravel(), [0.5])
