@@ -123,6 +123,29 @@ def run_study(data: str, checkpoints: dict[str, str], *, split: str = "val", tas
     return doc
 
 
+def relative_table(doc: dict, task: str) -> str:
+    """Checkpoint x condition table of the first metric (EPE / MAE) and its ratio to ``original``."""
+    metric = COLUMNS[task][0]
+    conds = doc["conditions"]
+    names = list(dict.fromkeys(r["checkpoint"] for r in doc["results"] if r["task"] == task))
+    out = ["| checkpoint | " + " | ".join(conds) + " |", "|---|" + "---|" * len(conds)]
+    for name in names:
+        vals = {r["condition"]: overall(r["result"]).get(metric) for r in doc["results"]
+                if r["task"] == task and r["checkpoint"] == name}
+        ref = vals.get("original")
+        cells = []
+        for c in conds:
+            v = vals.get(c)
+            if v is None:
+                cells.append("-")
+            elif ref and c != "original":
+                cells.append(f"{v:.3f} (x{v / ref:.2f})")
+            else:
+                cells.append(f"{v:.3f}")
+        out.append(f"| {name} | " + " | ".join(cells) + " |")
+    return "\n".join(out)
+
+
 def study_markdown(doc: dict) -> str:
     parts = [f"# Generalisation on `{doc['data']}` split `{doc['split']}`", "",
              "Inputs re-voxelised from raw events: `dt/10` keeps the last 10 ms of each 100 ms window, "
@@ -130,6 +153,8 @@ def study_markdown(doc: dict) -> str:
     for task in ("flow", "disparity"):
         rows = [dict(r, name=f"{r['checkpoint']} / {r['condition']}") for r in doc["results"] if r["task"] == task]
         if rows:
+            parts += ["", f"## {task}: {COLUMNS[task][0]} relative to the original input (pooled)", "",
+                      relative_table(doc, task)]
             parts += ["", f"## {task} (pooled)", "", markdown_table(rows, task, "pooled", name_key="name")]
             parts += ["", f"## {task} (per-frame)", "", markdown_table(rows, task, "per_frame", name_key="name")]
     return "\n".join(parts) + "\n"
@@ -162,7 +187,9 @@ def plot(doc: dict, path: Path) -> Path:
         ax.set_xticks(np.arange(len(conds)), conds)
         ax.set_ylabel(f"{metric} (px, pooled)")
         ax.set_title(f"{task}: {metric} under sparser events")
-        ax.legend()
+        top = ax.get_ylim()[1]
+        ax.set_ylim(0, top * 1.2)  # room for the legend above the bars
+        ax.legend(loc="upper center", ncol=max(1, len(names)), fontsize=8, frameon=False)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.stem + ".tmp.png")
