@@ -1,7 +1,7 @@
 """The refinement's local correlation lookup, computed on the fly (NHWC).
 
 The release builds the all-pairs volume ``corr[p, q] = f0(p) . f1(q) / sqrt(C)`` (``CorrBlock``
-with one level) and samples, for every pixel ``p``, the ``(2r+1)^2`` points
+with one level; its ``sqrt(C)`` is computed in float32 even in a float64 run, and so is ours) and samples, for every pixel ``p``, the ``(2r+1)^2`` points
 ``coords(p) + (i - r, j - r)`` of its slice bilinearly (corner-aligned, zeros outside); channel
 ``i*(2r+1) + j`` has the x offset ``i - r`` (outer) and the y offset ``j - r`` (inner).
 
@@ -16,16 +16,21 @@ algorithm, quadratic memory) for tests on tiny shapes only.
 """
 from __future__ import annotations
 
-import math
-
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from ematch_jax.warp import bilinear_sample, coordinate_dtype
 
 __all__ = ["local_correlation_lookup", "all_pairs_correlation", "lookup_from_volume", "METHODS"]
 
 METHODS = ("taps", "rows")
+
+
+def release_scale(c: int, dtype) -> jax.Array:
+    """The release's ``CorrBlock`` divisor ``torch.sqrt(torch.tensor(C).float())``: sqrt(C)
+    rounded to float32 (also in a float64 run), as a ``dtype`` scalar."""
+    return jnp.asarray(np.sqrt(np.float32(c)), dtype)
 
 
 def _integer_correlations(f0, f1, x0, y0, radius: int, method: str):
@@ -43,7 +48,7 @@ def _integer_correlations(f0, f1, x0, y0, radius: int, method: str):
     # Clamp the window origin so that windows entirely outside stay entirely in the zero border.
     ox = jnp.clip(x0, -(r + 2), w + r).astype(jnp.int32) - r + pad      # padded x of a = 0
     oy = jnp.clip(y0, -(r + 2), h + r).astype(jnp.int32) - r + pad
-    scale = jnp.asarray(math.sqrt(c), f0.dtype)
+    scale = release_scale(c, f0.dtype)
 
     # Flat 2-D gathers (batch folded into the row index): XLA compiles these far better than
     # batched gathers, notably on CPU.
@@ -132,7 +137,7 @@ def all_pairs_correlation(f0: jax.Array, f1: jax.Array) -> jax.Array:
     """
     c = f0.shape[-1]
     return jnp.einsum("bhwc,buvc->bhwuv", f0, f1,
-                      precision=jax.lax.Precision.HIGHEST) / jnp.asarray(math.sqrt(c), f0.dtype)
+                      precision=jax.lax.Precision.HIGHEST) / release_scale(c, f0.dtype)
 
 
 def lookup_from_volume(volume: jax.Array, coords: jax.Array, radius: int = 4) -> jax.Array:

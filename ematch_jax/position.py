@@ -12,34 +12,52 @@ import math
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 __all__ = ["sine_position_encoding", "add_position"]
 
 
+def _axis_table(n: int, num_pos_feats: int, temperature: float, dtype) -> np.ndarray:
+    """``(n, F)`` NumPy table of one axis, computed at trace time (shapes are static).
+
+    The arguments ``(i + 1) / (n + 1e-6) * 2 pi / dim_t`` are formed with IEEE operations in
+    ``dtype`` in the release's order (float32 arithmetic matches PyTorch's bit for bit); the sines
+    and cosines are then evaluated in float64 and rounded once to ``dtype``, i.e. correctly rounded.
+    (XLA's float32 ``sin`` differs from that in about a quarter of the entries, which the random-
+    weight parity fixture amplifies to 1e-5 px.)
+    """
+    t = np.dtype(dtype).type
+    embed = np.arange(1, n + 1, dtype=dtype) / (t(n) + t(1e-6)) * t(2 * math.pi)
+    i = np.arange(num_pos_feats, dtype=dtype)
+    dim_t = (t(temperature) ** (t(2) * np.floor(i / t(2)) / t(num_pos_feats))).astype(dtype)
+    pos = (embed[:, None] / dim_t).astype(dtype).astype(np.float64)
+    # stack((sin(even), cos(odd)), -1).flatten(): sin0, cos1, sin2, cos3, ...
+    table = np.stack([np.sin(pos[:, 0::2]), np.cos(pos[:, 1::2])], axis=-1).reshape(n, num_pos_feats)
+    return table.astype(dtype)
+
+
 def sine_position_encoding(h: int, w: int, num_pos_feats: int = 64, temperature: float = 10000,
                            dtype=jnp.float32) -> jax.Array:
-    """Sine position encoding of an ``h x w`` grid.
+    """Sine position encoding of an ``h x w`` grid (a constant: computed with NumPy when traced).
 
-    Returns ``(h, w, 2 * num_pos_feats)`` of ``dtype``: channels ``[0, F)`` encode the row,
-    ``[F, 2F)`` the column (``F = num_pos_feats``, even).
+    Args:
+      h, w: grid size.
+      num_pos_feats: ``F`` features per axis (even).
+      temperature: ``T``.
+      dtype: float32 (the release's) or float64 arithmetic; other dtypes are computed in float32
+        and cast.
+
+    Returns:
+      ``(h, w, 2 * num_pos_feats)`` of ``dtype``: channels ``[0, F)`` encode the row,
+      ``[F, 2F)`` the column.
     """
     if num_pos_feats % 2:
         raise ValueError(f"sine_position_encoding: num_pos_feats must be even, got {num_pos_feats}")
-    eps = 1e-6
-    scale = 2 * math.pi
-    y_embed = jnp.arange(1, h + 1, dtype=dtype) / (jnp.asarray(h, dtype) + eps) * scale   # (h,)
-    x_embed = jnp.arange(1, w + 1, dtype=dtype) / (jnp.asarray(w, dtype) + eps) * scale   # (w,)
-    dim_t = jnp.arange(num_pos_feats, dtype=dtype)
-    dim_t = jnp.asarray(temperature, dtype) ** (2 * (dim_t // 2) / num_pos_feats)
-
-    def encode(embed):                                   # (n,) -> (n, F)
-        pos = embed[:, None] / dim_t
-        # stack((sin(even), cos(odd)), -1).flatten(): sin0, cos1, sin2, cos3, ...
-        return jnp.stack([jnp.sin(pos[:, 0::2]), jnp.cos(pos[:, 1::2])], axis=-1).reshape(
-            embed.shape[0], num_pos_feats)
-
-    pos_y = jnp.broadcast_to(encode(y_embed)[:, None, :], (h, w, num_pos_feats))
-    pos_x = jnp.broadcast_to(encode(x_embed)[None, :, :], (h, w, num_pos_feats))
+    work = np.float64 if np.dtype(dtype) == np.float64 else np.float32
+    pos_y = jnp.asarray(_axis_table(h, num_pos_feats, temperature, work)).astype(dtype)   # (h, F)
+    pos_x = jnp.asarray(_axis_table(w, num_pos_feats, temperature, work)).astype(dtype)   # (w, F)
+    pos_y = jnp.broadcast_to(pos_y[:, None, :], (h, w, num_pos_feats))
+    pos_x = jnp.broadcast_to(pos_x[None, :, :], (h, w, num_pos_feats))
     return jnp.concatenate([pos_y, pos_x], axis=-1)
 
 

@@ -34,6 +34,11 @@ def test_encoding_matches_loops():
     chex.assert_shape(pe32, (4, 6, 128))
     chex.assert_type(pe32, jnp.float32)
     np.testing.assert_allclose(pe32, encoding_loops(4, 6, 64), atol=2e-6)
+    # float32 as the release forms it (IEEE float32 arguments), then correctly rounded trig
+    f32 = np.float32
+    arg = (f32(3) / (f32(4) + f32(1e-6)) * f32(2 * math.pi)) / (f32(10000) ** (f32(2) * f32(2) / f32(64)))
+    assert pe32[2, 0, 4] == f32(math.sin(float(f32(arg))))
+    assert pe32[2, 0, 5] == f32(math.cos(float(f32(arg))))
     # first two channels of the first row: sin and cos of the same angle
     a = 1 / (4 + 1e-6) * 2 * math.pi
     np.testing.assert_allclose(pe32[0, 3, :2], [math.sin(a), math.cos(a)], atol=1e-6)
