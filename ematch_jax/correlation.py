@@ -1,9 +1,10 @@
 """The refinement's local correlation lookup, computed on the fly (NHWC).
 
 The release builds the all-pairs volume ``corr[p, q] = f0(p) . f1(q) / sqrt(C)`` (``CorrBlock``
-with one level; its ``sqrt(C)`` is computed in float32 even in a float64 run, and so is ours) and samples, for every pixel ``p``, the ``(2r+1)^2`` points
-``coords(p) + (i - r, j - r)`` of its slice bilinearly (corner-aligned, zeros outside); channel
-``i*(2r+1) + j`` has the x offset ``i - r`` (outer) and the y offset ``j - r`` (inner).
+with one level; its ``sqrt(C)`` is computed in float32 even in a float64 run, and so is ours)
+and samples, for every pixel ``p``, the ``(2r+1)^2`` points ``coords(p) + (i - r, j - r)`` of its
+slice bilinearly (corner-aligned, zeros outside); channel ``i*(2r+1) + j`` has the x offset
+``i - r`` (outer) and the y offset ``j - r`` (inner).
 
 All taps of a pixel share one fractional part, so the lookup needs only the correlations with the
 ``(2r+2)^2`` integer neighbours ``(floor(x) - r + a, floor(y) - r + b)``, combined with the 4
@@ -22,7 +23,7 @@ import numpy as np
 
 from ematch_jax.warp import bilinear_sample, coordinate_dtype
 
-__all__ = ["local_correlation_lookup", "all_pairs_correlation", "lookup_from_volume", "METHODS"]
+__all__ = ["local_correlation_lookup", "all_pairs_correlation", "lookup_from_volume", "release_scale", "METHODS"]
 
 METHODS = ("taps", "rows")
 

@@ -19,9 +19,10 @@
 
 The release samples the local windows with ``grid_sample`` at integer pixel positions; here they
 are integer shifts of a zero-padded ``f1`` (the same values, without interpolation round-off).
-Correlations of the local matchers are per-pixel dot products at full precision; the global
-ones use ``einsum`` with ``precision`` (default: JAX's default matmul precision, which may be TF32
-on GPUs; pass ``jax.lax.Precision.HIGHEST`` or set ``jax.default_matmul_precision`` for parity).
+All dot products run at ``Precision.HIGHEST`` by default: JAX's own default may use TF32 on
+recent NVIDIA GPUs, which would move the expected coordinates by hundredths of a pixel; PyTorch's default
+float32 matmul (``allow_tf32=False``) is true float32. The global matchers take ``precision`` to
+trade that for speed.
 Scores, softmax and results are computed in float32 or wider (``promote_types(dtype, float32)``),
 so bfloat16 features still give pixel-accurate coordinates; float64 stays float64.
 All functions are pure and usable inside ``jax.jit``, ``jax.grad`` and ``jax.checkpoint``.
@@ -41,6 +42,7 @@ __all__ = ["global_2d", "global_1d", "local_2d", "local_1d", "MATCHERS", "get_ma
 # Score matrices with more elements than this (per batch element) are computed in chunks.
 AUTO_CHUNK_ELEMENTS = 1 << 25
 _MASKED = -1e9
+_HIGHEST = jax.lax.Precision.HIGHEST
 
 
 def _check(f0, f1, name):
@@ -79,7 +81,7 @@ def _map_chunks(fn, queries, chunk: int):
 
 
 def global_2d(f0: jax.Array, f1: jax.Array, *, radius=None, chunk_size: int | None = None,
-              precision=None) -> jax.Array:
+              precision=_HIGHEST) -> jax.Array:
     """Global 2-D softmax matching (flow).
 
     Args:
@@ -87,7 +89,8 @@ def global_2d(f0: jax.Array, f1: jax.Array, *, radius=None, chunk_size: int | No
       radius: ignored (global).
       chunk_size: query pixels per chunk; ``None`` chunks automatically only when the
         ``(HW)^2`` score matrix exceeds ``AUTO_CHUNK_ELEMENTS``. Chunked == unchunked.
-      precision: ``einsum`` precision of the correlation and of the expectation.
+      precision: ``einsum`` precision of the correlation and of the expectation (default
+        HIGHEST: true float32 like PyTorch's default, not TF32; the cost is small at 1/8 scale).
 
     Returns:
       ``(B, H, W, 2)`` flow ``(u, v)`` in pixels.
@@ -112,7 +115,7 @@ def global_2d(f0: jax.Array, f1: jax.Array, *, radius=None, chunk_size: int | No
 
 
 def global_1d(f0: jax.Array, f1: jax.Array, *, radius=None, chunk_size: int | None = None,
-              precision=None) -> jax.Array:
+              precision=_HIGHEST) -> jax.Array:
     """Global 1-D (per row) softmax matching (stereo, left = ``f0``, right = ``f1``).
 
     Args:
@@ -120,7 +123,7 @@ def global_1d(f0: jax.Array, f1: jax.Array, *, radius=None, chunk_size: int | No
       radius: ignored (global).
       chunk_size: rows per chunk; ``None`` chunks automatically only when the ``H * W * W``
         score tensor exceeds ``AUTO_CHUNK_ELEMENTS``. Chunked == unchunked.
-      precision: ``einsum`` precision of the correlation.
+      precision: ``einsum`` precision of the correlation (default HIGHEST, as ``global_2d``).
 
     Returns:
       ``(B, H, W, 1)`` disparity ``>= 0`` (up to round-off) in pixels.
