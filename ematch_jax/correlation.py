@@ -34,7 +34,7 @@ def release_scale(c: int, dtype) -> jax.Array:
     return jnp.asarray(np.sqrt(np.float32(c)), dtype)
 
 
-def _integer_correlations(f0, f1, x0, y0, radius: int, method: str):
+def _integer_correlations(f0, f1, x0, y0, radius: int, method: str, unroll: int = 1):
     """``c[..., a, b] = f0(p) . f1(x0 - r + a, y0 - r + b) / sqrt(C)`` (0 outside the image).
 
     ``f0, f1 (B, H, W, C)``, ``x0, y0 (B, H, W)`` integer-valued floats. Returns
@@ -79,14 +79,15 @@ def _integer_correlations(f0, f1, x0, y0, radius: int, method: str):
 
         grid = jnp.stack(jnp.meshgrid(jnp.arange(n, dtype=jnp.int32), jnp.arange(n, dtype=jnp.int32),
                                       indexing="ij"), axis=-1).reshape(n * n, 2)   # (a, b), b inner
-        corr = jnp.moveaxis(jax.lax.map(tap, grid), 0, 1).reshape(-1, n, n)        # (BHW, a, b)
+        _, corr = jax.lax.scan(lambda carry, ab: (carry, tap(ab)), None, grid, unroll=unroll)
+        corr = jnp.moveaxis(corr, 0, 1).reshape(-1, n, n)                         # (BHW, a, b)
     else:
         raise ValueError(f"local_correlation_lookup: unknown method {method!r}; choose one of {METHODS}")
     return corr.reshape(b, h, w, n, n) / scale
 
 
 def local_correlation_lookup(f0: jax.Array, f1: jax.Array, coords: jax.Array, radius: int = 4,
-                             *, method: str = "taps") -> jax.Array:
+                             *, method: str = "taps", unroll: int = 1) -> jax.Array:
     """Bilinear lookup of the all-pairs correlation around ``coords``, without building it.
 
     Args:
@@ -98,6 +99,8 @@ def local_correlation_lookup(f0: jax.Array, f1: jax.Array, coords: jax.Array, ra
         feature map at a time) or ``'rows'`` (a loop over the 2r+2 x offsets, 2r+2 taps per
         step); the same numbers, different speed (``experiments/bench_correlation.py``: on CPU,
         120x160x128, r = 4, 'taps' is ~2x faster and needs ~4x less memory).
+      unroll: ``'taps'`` only: taps per loop trip (``lax.scan(unroll=...)``); more trips cost
+        loop overhead on GPUs, more taps per trip cost memory (one feature map each).
 
     Returns:
       ``(B, H, W, (2r+1)^2)``; channel ``i*(2r+1) + j`` is the volume ``f0 . f1 / sqrt(C)`` sampled
@@ -116,7 +119,8 @@ def local_correlation_lookup(f0: jax.Array, f1: jax.Array, coords: jax.Array, ra
     y = coords[..., 1]
     x0 = jnp.floor(x)
     y0 = jnp.floor(y)
-    corr = _integer_correlations(f0, f1, jax.lax.stop_gradient(x0), jax.lax.stop_gradient(y0), r, method)
+    corr = _integer_correlations(f0, f1, jax.lax.stop_gradient(x0), jax.lax.stop_gradient(y0), r, method,
+                                 unroll)
     # grid_sample's weights for the sample at (x + i - r, y + j - r), the same for every (i, j).
     x1 = x0 + 1
     y1 = y0 + 1

@@ -45,7 +45,8 @@ def main():
     p.add_argument("--channels", type=int, default=128)
     p.add_argument("--radius", type=int, default=4)
     p.add_argument("--repeat", type=int, default=5)
-    p.add_argument("--variants", default=",".join(METHODS) + ",volume")
+    p.add_argument("--variants", default=",".join(METHODS) + ",taps:10,volume",
+                   help="comma-separated: taps, rows, taps:<unroll>, volume (the release's all-pairs volume)")
     p.add_argument("--no-backward", action="store_true")
     a = p.parse_args()
     rng = np.random.default_rng(0)
@@ -57,6 +58,8 @@ def main():
     for v in a.variants.split(","):
         if v == "volume":
             look = lambda x, y, c: lookup_from_volume(all_pairs_correlation(x, y), c, a.radius)
+        elif ":" in v:          # taps:<unroll>
+            look = lambda x, y, c, u=int(v.split(":")[1]): local_correlation_lookup(x, y, c, a.radius, unroll=u)
         else:
             look = lambda x, y, c, v=v: local_correlation_lookup(x, y, c, a.radius, method=v)
         fwd = jax.jit(look)

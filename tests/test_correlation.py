@@ -9,7 +9,7 @@ from jax.test_util import check_grads
 from ematch_jax.correlation import METHODS, all_pairs_correlation, local_correlation_lookup, lookup_from_volume
 from ematch_jax.warp import bilinear_sample
 
-lookup = jax.jit(local_correlation_lookup, static_argnames=("radius", "method"))
+lookup = jax.jit(local_correlation_lookup, static_argnames=("radius", "method", "unroll"))
 volume_lookup = jax.jit(lambda f0, f1, c, radius: lookup_from_volume(all_pairs_correlation(f0, f1), c, radius),
                         static_argnums=3)
 
@@ -28,12 +28,12 @@ def inputs(b=2, h=4, w=5, c=3, seed=0, spread=7.0, special=True):
     return f0, f1, coords
 
 
-@pytest.mark.parametrize("method", METHODS)
-def test_lookup_equals_volume_lookup(method):
+@pytest.mark.parametrize("method,unroll", [(m, 1) for m in METHODS] + [("taps", 5)])
+def test_lookup_equals_volume_lookup(method, unroll):
     f0, f1, coords = inputs()
     with jax.enable_x64(True):
         a0, a1, c = jnp.asarray(f0), jnp.asarray(f1), jnp.asarray(coords)
-        out = lookup(a0, a1, c, radius=2, method=method)
+        out = lookup(a0, a1, c, radius=2, method=method, unroll=unroll)
         chex.assert_shape(out, (2, 4, 5, 25))
         chex.assert_type(out, jnp.float64)
         ref = volume_lookup(a0, a1, c, 2)
