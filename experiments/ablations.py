@@ -9,12 +9,15 @@ split for flow and disparity. Writes ``ablations.md`` / ``ablations.json`` (pool
 parameter counts, training time) into ``--out``; per-variant results are kept in
 ``--out/<variant>/result.json`` so an interrupted study resumes.
 
-Without ``--data`` it first writes a small synthetic DSEC-format set (``ematch_jax.data.synth``) to
-``--out/data``. Defaults are sized for ~10-15 minutes for all variants on a 2-core CPU; ``--steps`` and
-``--variants`` change the budget and the rows.
+Without ``--data`` it first writes a small synthetic DSEC-format set (``ematch_jax.data.synth``, 4
+sequences of 2 s at 64x96) to ``--out/data``. The defaults (60 steps, batch 2, crop = the synthetic
+frame) are sized for the time budget, ~2-3 minutes per variant on a quiet 2-core CPU, most of it
+compiling the train step (reruns hit JAX's persistent cache); that is far too short for the rows to
+differ meaningfully: use ``--steps`` in the thousands for a real comparison. ``--variants`` picks rows.
 
     python experiments/ablations.py --out runs/ablations                    # synthetic data, defaults
-    python experiments/ablations.py --data DSEC_DIR --out runs/abl --steps 20000 --set batch_size=4
+    python experiments/ablations.py --out runs/ablations --steps 3000                 # a real comparison
+    python experiments/ablations.py --data DSEC_DIR --out runs/abl --steps 20000 --batch-size 4
 
 Note on ``wo_attention``: the paper removes the attention operations and keeps the FFN; the model's
 switches cannot express exactly that, so this row turns the self layers off (``use_self_attn=False``)
@@ -50,7 +53,10 @@ VARIANTS: dict[str, tuple[str, dict]] = {
     "wo_multiscale": ("w/o multi-scale", {"multi_scale": False}),
     "wo_refinement": ("w/o refinement", {"use_refinement": False}),
 }
-DEFAULT_STEPS = 100
+# ~2-3 min per variant on a quiet 2-core CPU, most of it XLA compiling the unified train step; far too
+# few steps for the rows to differ meaningfully -- a real comparison needs thousands (--steps)
+DEFAULT_STEPS = 60
+DEFAULT_BATCH = 2
 DEFAULT_SYNTH = dict(sequences=4, height=64, width=96, duration_s=2.0)
 # every variant: no validation inside training (the study evaluates the export), one checkpoint at the end
 BASE_SETS = ["val_every=0", "log_every=10"]
@@ -176,7 +182,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--variants", default=",".join(VARIANTS), help=f"comma list of {', '.join(VARIANTS)}")
     p.add_argument("--steps", type=int, default=DEFAULT_STEPS, help="training steps per variant (equal budget)")
     p.add_argument("--recipe", default="tiny")
-    p.add_argument("--batch-size", type=int, default=None)
+    p.add_argument("--batch-size", type=int, default=DEFAULT_BATCH)
     p.add_argument("--set", action="append", default=[], dest="sets", metavar="KEY=VALUE",
                    help="extra recipe overrides passed to every variant's training")
     p.add_argument("--max-samples", type=int, default=None, help="evaluate only the first N val samples")

@@ -194,6 +194,9 @@ def test_ablations_end_to_end(tiny_data, tmp_path, monkeypatch, capsys):
         zero = evaluation.zero_flow_predictor() if task == "flow" else evaluation.constant_disparity_predictor(1.0)
         return zero, type("P", (), {"cfg": _Cfg})()
 
+    import ematch_jax.train.trainer as trainer
+
+    monkeypatch.setattr(trainer, "setup_compile_cache", lambda path: None)  # no global cache from a test
     monkeypatch.setattr(ablations, "train_variant", fake_train)
     monkeypatch.setattr(evaluation, "checkpoint_predictor", fake_predictor)
     args = ["--data", str(tiny_data), "--out", str(tmp_path / "abl"), "--variants", "baseline,wo_sca",
