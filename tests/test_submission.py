@@ -1,7 +1,6 @@
 """DSEC submission writer and checker: a valid tiny submission passes, each kind of defect is reported."""
 from __future__ import annotations
 
-import argparse
 import zipfile
 from pathlib import Path
 
