@@ -146,3 +146,20 @@ def test_bfloat16_features_give_float32_results():
         chex.assert_type(out, jnp.float32)
         # the same bfloat16 values in float32: only the products' rounding differs
         np.testing.assert_allclose(out, fn(*ref), atol=0.05)
+
+
+@pytest.mark.parametrize("h,w,radius,row", [(9, 17, 4, False), (3, 20, 4, True), (16, 8, 1, False)])
+def test_tiled_window_correlation_equals_per_offset_loop(h, w, radius, row):
+    f0, f1 = feats((2, h, w, 3), seed=5)
+    offsets = (np.array([(dx, 0) for dx in range(-radius, radius + 1)]) if row
+               else matching.window_offsets_2d(radius))
+    with jax.enable_x64(True):
+        a0, a1 = jnp.asarray(f0), jnp.asarray(f1)
+        tiled = jax.jit(lambda a, b: matching._window_correlation(a, b, offsets, jnp.float64))(a0, a1)
+        loop = jax.jit(lambda a, b: matching._window_correlation_loop(a, b, offsets, jnp.float64))(a0, a1)
+        chex.assert_shape(tiled, (2, h, w, len(offsets)))
+        np.testing.assert_allclose(tiled, loop, rtol=0, atol=1e-12)
+        # offset (dx, dy) of pixel (y, x) is f0(y, x) . f1(y + dy, x + dx) / sqrt(C)
+        k = len(offsets) - 1
+        dx, dy = offsets[k]
+        np.testing.assert_allclose(tiled[1, 0, 0, k], f0[1, 0, 0] @ f1[1, dy, dx] / np.sqrt(3), atol=1e-12)
