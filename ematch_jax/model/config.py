@@ -106,7 +106,8 @@ class EMatchConfig:
         return self.upsample_factor * (2 if not self.multi_scale else 1)
 
     def scale_factor(self, scale: int) -> int:
-        return self.upsample_factor * 2 ** (self.num_scales - 1 - scale)
+        """Upsampling factor from scale ``scale`` to full resolution (8 at 1/8, 4 at 1/4)."""
+        return self.final_factor * 2 ** (self.num_scales - 1 - scale)
 
     @property
     def num_predictions(self) -> int:

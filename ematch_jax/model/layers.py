@@ -9,28 +9,74 @@ import math
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import nnx
+
+
+def _fans(shape) -> tuple[int, int]:
+    """``(fan_in, fan_out)`` of an HWIO conv kernel or an ``(in, out)`` linear kernel."""
+    rf = int(np.prod(shape[:-2])) if len(shape) > 2 else 1
+    return shape[-2] * rf, shape[-1] * rf
+
+
+def _host_rng(key):
+    """A NumPy generator seeded by a concrete JAX key, or None while tracing (jit / eval_shape)."""
+    try:
+        data = np.asarray(jax.random.key_data(key)).ravel().astype(np.uint64)
+    except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
+        return None
+    return np.random.default_rng(data.tolist())
+
+
+def scaled_init(scale: float, mode: str, distribution: str):
+    """Variance-scaling initialiser (``var = scale / fan``), like ``jax.nn.initializers.variance_scaling``
+    with ``'uniform'`` or untruncated ``'normal'``. With a concrete key the values are drawn on the
+    host with NumPy (one model build would otherwise compile one XLA program per parameter shape);
+    under a trace it falls back to ``jax.random``. Deterministic for a given key either way."""
+
+    def init(key, shape, dtype=jnp.float32):
+        shape = tuple(shape)
+        fan_in, fan_out = _fans(shape)
+        fan = {"fan_in": fan_in, "fan_out": fan_out, "fan_avg": (fan_in + fan_out) / 2}[mode]
+        var = scale / max(fan, 1)
+        rng = _host_rng(key)
+        if distribution == "uniform":
+            bound = float(np.sqrt(3 * var))
+            if rng is None:
+                return jax.random.uniform(key, shape, dtype, -bound, bound)
+            return jnp.asarray(rng.uniform(-bound, bound, shape), dtype)
+        std = float(np.sqrt(var))
+        if rng is None:
+            return std * jax.random.normal(key, shape, dtype)
+        return jnp.asarray(rng.normal(0.0, std, shape), dtype)
+
+    return init
 
 
 def torch_default_kernel_init():
     """PyTorch's default conv/linear weight init: U(-1/sqrt(fan_in), 1/sqrt(fan_in))."""
-    return jax.nn.initializers.variance_scaling(1.0 / 3.0, "fan_in", "uniform")
+    return scaled_init(1.0 / 3.0, "fan_in", "uniform")
 
 
 def kaiming_fan_out_init():
     """``kaiming_normal_(mode='fan_out', nonlinearity='relu')`` (the TRN's convolutions)."""
-    return jax.nn.initializers.variance_scaling(2.0, "fan_out", "normal")
+    return scaled_init(2.0, "fan_out", "normal")
 
 
 def xavier_init():
-    return jax.nn.initializers.xavier_uniform()
+    """``xavier_uniform_`` (the attention matrices)."""
+    return scaled_init(1.0, "fan_avg", "uniform")
 
 
 def torch_default_bias_init(fan_in: int):
+    """PyTorch's default bias init: U(-1/sqrt(fan_in), 1/sqrt(fan_in))."""
     bound = 1.0 / math.sqrt(max(fan_in, 1))
 
     def init(key, shape, dtype=jnp.float32):
-        return jax.random.uniform(key, shape, dtype, -bound, bound)
+        rng = _host_rng(key)
+        if rng is None:
+            return jax.random.uniform(key, shape, dtype, -bound, bound)
+        return jnp.asarray(rng.uniform(-bound, bound, tuple(shape)), dtype)
 
     return init
 

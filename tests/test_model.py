@@ -1,0 +1,203 @@
+"""EMatch model (tiny config): config, shapes and dtypes, modes, ablations, gradients, retracing."""
+from __future__ import annotations
+
+import json
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import nnx
+
+from ematch_jax.model import EMatch, EMatchConfig, forward, get_config
+
+H, W = 32, 64
+
+
+def _inputs(b=1, h=H, w=W, bins=15, seed=0):
+    rng = np.random.default_rng(seed)
+    v0 = rng.normal(size=(b, h, w, bins)).astype(np.float32)
+    v1 = np.roll(v0, 2, axis=2) + 0.1 * rng.normal(size=v0.shape).astype(np.float32)
+    return jnp.asarray(v0), jnp.asarray(v1)
+
+
+def _jit_forward(model, task, train):
+    graphdef, params = nnx.split(model)
+    fn = jax.jit(lambda p, a, b: forward(graphdef, p, a, b, task=task, train=train))
+    return fn, params
+
+
+# ------------------------------------------------------------------ config
+def test_config_roundtrip_and_presets():
+    cfg = get_config("paper", tasks=("flow",), compat="official")
+    d = json.loads(json.dumps(cfg.to_dict()))
+    assert EMatchConfig.from_dict(d) == cfg
+    assert d["matchers"] == {"flow": ["global_2d", "local_2d"], "disparity": ["global_1d", "local_1d"]}
+    assert cfg.num_predictions == 8 and cfg.stride == 32
+    assert get_config("tiny", matchers={"flow": ("global_2d", "local_2d")}, tasks=("flow",)).matcher_names("flow")[1] == "local_2d"
+    assert hash(get_config("tiny")) == hash(get_config("tiny"))
+    assert get_config("paper", multi_scale=False).final_factor == 8
+
+
+@pytest.mark.parametrize("overrides,match", [
+    (dict(tasks=("optical",)), "tasks"),
+    (dict(bins=16), "divisible by groups"),
+    (dict(compat="torch"), "compat"),
+    (dict(dtype="int8"), "dtype"),
+    (dict(matchers={"flow": ("global_2d", "nope"), "disparity": ("global_1d", "local_1d")}), "unknown matcher"),
+    (dict(num_heads=2), "num_heads"),
+])
+def test_config_validation(overrides, match):
+    with pytest.raises(ValueError, match=match):
+        get_config("tiny", **overrides)
+    with pytest.raises(ValueError, match="unknown EMatchConfig fields"):
+        EMatchConfig.from_dict({"colour": 1})
+    with pytest.raises(ValueError, match="preset"):
+        get_config("huge")
+
+
+def test_input_checks():
+    model = EMatch(get_config("tiny", tasks=("flow",)), rngs=nnx.Rngs(0))
+    v0, v1 = _inputs(h=40)
+    with pytest.raises(ValueError, match="multiples of 32"):
+        model(v0, v1)
+    v0, v1 = _inputs()
+    with pytest.raises(ValueError, match="task 'disparity' not in"):
+        model(v0, v1, task="disparity")
+    with pytest.raises(ValueError, match="bins=15"):
+        model(v0[..., :5], v1[..., :5])
+
+
+# ------------------------------------------------------------- shapes/modes
+@pytest.mark.parametrize("compat,task", [("official", "flow"), ("corrected", "disparity")])
+def test_shapes_train_and_eval(compat, task):
+    cfg = get_config("tiny", compat=compat)
+    model = EMatch(cfg, rngs=nnx.Rngs(0))
+    v0, v1 = _inputs(b=2)
+    n = cfg.num_predictions
+    assert n == 4
+    train_fn, params = _jit_forward(model, task, True)
+    preds = train_fn(params, v0, v1)
+    tail = (2,) if task == "flow" else ()
+    chex.assert_shape(preds, (n, 2, H, W) + tail)
+    chex.assert_type(preds, jnp.float32)
+    chex.assert_tree_all_finite(preds)
+    if task == "disparity":
+        assert float(preds.min()) >= 0.0  # clamped after every update; upsampling keeps it >= 0
+    eval_fn, _ = _jit_forward(model, task, False)
+    out = eval_fn(params, v0, v1)
+    chex.assert_shape(out, (2, H, W) + tail)
+    # eval returns the last training prediction
+    np.testing.assert_allclose(np.asarray(out), np.asarray(preds[-1]), rtol=1e-5, atol=1e-5)
+
+
+def test_official_and_corrected_differ_only_where_documented():
+    """Same weights: the disparity match is identical in both modes, its refinement (lookup at
+    ``(x + d, y + d)`` vs ``(x - d, y)``) is not."""
+    v0, v1 = _inputs()
+    outs = {}
+    for compat in ("official", "corrected"):
+        model = EMatch(get_config("tiny", compat=compat, multi_scale=False), rngs=nnx.Rngs(3))
+        fn, params = _jit_forward(model, "disparity", True)
+        outs[compat] = np.asarray(fn(params, v0, v1))
+    do, dc = outs["official"], outs["corrected"]
+    np.testing.assert_allclose(do[0], dc[0], rtol=1e-6, atol=1e-6)
+    assert np.abs(do[1] - dc[1]).max() > 1e-6
+
+
+@pytest.mark.parametrize("switch", ["use_trn", "use_convgru", "use_sca", "use_self_attn", "use_cross_attn",
+                                    "use_ffn", "use_position", "multi_scale", "use_refinement"])
+def test_ablation_switches_build_and_run(switch):
+    cfg = get_config("tiny", **{switch: False})
+    model = EMatch(cfg, rngs=nnx.Rngs(0))
+    task = "disparity" if switch in ("use_convgru", "use_self_attn", "use_position") else "flow"
+    fn, params = _jit_forward(model, task, True)
+    out = fn(params, *_inputs())
+    expected = (cfg.num_predictions, 1, H, W) + ((2,) if task == "flow" else ())
+    chex.assert_shape(out, expected)
+    chex.assert_tree_all_finite(out)
+    full = nnx.state(EMatch(get_config("tiny"), rngs=nnx.Rngs(0)), nnx.Param)
+    n_full = sum(x.size for x in jax.tree.leaves(full))
+    n = sum(x.size for x in jax.tree.leaves(nnx.state(model, nnx.Param)))
+    if switch not in ("use_position", "use_cross_attn"):
+        assert n != n_full  # the switch removes (or resizes) modules
+    if switch == "multi_scale":
+        assert cfg.num_predictions == 2 and model.upsampler.conv2.kernel[...].shape[-1] == 8 * 8 * 9
+    if switch == "use_refinement":
+        assert cfg.num_predictions == 2
+
+
+def test_bfloat16_compute_float32_params():
+    model = EMatch(get_config("tiny", dtype="bfloat16", tasks=("flow",)), rngs=nnx.Rngs(0))
+    assert all(x.dtype == jnp.float32 for x in jax.tree.leaves(nnx.state(model, nnx.Param)))
+    fn, params = _jit_forward(model, "flow", False)
+    out = fn(params, *_inputs())
+    chex.assert_shape(out, (1, H, W, 2))
+    chex.assert_type(out, jnp.float32)
+    chex.assert_tree_all_finite(out)
+
+
+def test_jit_does_not_retrace_and_grads_flow():
+    model = EMatch(get_config("tiny", tasks=("flow",), remat=True, multi_scale=False), rngs=nnx.Rngs(0))
+    graphdef, params = nnx.split(model)
+    traces = []
+
+    def loss(p, a, b):
+        traces.append(1)
+        return jnp.mean(jnp.abs(forward(graphdef, p, a, b, task="flow", train=True)))
+
+    step = jax.jit(jax.value_and_grad(loss))
+    for seed in range(3):
+        value, grads = step(params, *_inputs(seed=seed))
+    assert len(traces) == 1
+    assert np.isfinite(float(value))
+    g = jax.tree.leaves(grads)
+    assert all(np.all(np.isfinite(np.asarray(x))) for x in g)
+    # gradients reach the encoder, the attention and the refinement head
+    assert float(jnp.abs(grads["backbone"]["conv1"]["kernel"][...]).max()) > 0
+    assert float(jnp.abs(grads["transformer"]["layers"][0]["self_attn"]["q_proj"]["kernel"][...]).max()) > 0
+    assert float(jnp.abs(grads["refine_flow"]["flow_head"]["conv2"]["kernel"][...]).max()) > 0
+
+
+# --------------------------------------------------------------- gradients
+def test_check_grads_attention_and_convgru():
+    from jax.test_util import check_grads
+
+    from ematch_jax.model.attention import TransformerLayer, shift_window_mask
+    from ematch_jax.model.layers import ConvGRU
+
+    with jax.enable_x64(True):
+        layer = TransformerLayer(8, ffn=True, ffn_expansion=2, dtype=jnp.float64, rngs=nnx.Rngs(0))
+        gdef, st = nnx.split(layer)
+        st = jax.tree.map(lambda x: jnp.asarray(x, jnp.float64), st)
+        rng = np.random.default_rng(0)
+        s = jnp.asarray(rng.normal(size=(1, 4, 6, 8)))
+        t = jnp.asarray(rng.normal(size=(1, 4, 6, 8)))
+        for splits, shift in [(1, False), (2, True)]:
+            f = lambda p, a, b: nnx.merge(gdef, p)(a, b, splits=splits, shift=shift)
+            check_grads(f, (st, s, t), order=1, modes=["rev"], atol=1e-4, rtol=1e-4, eps=1e-6)
+        gru = ConvGRU(3, 2, dtype=jnp.float64, rngs=nnx.Rngs(1))
+        gdef2, st2 = nnx.split(gru)
+        st2 = jax.tree.map(lambda x: jnp.asarray(x, jnp.float64), st2)
+        h = jnp.asarray(rng.normal(size=(1, 4, 4, 3)))
+        x = jnp.asarray(rng.normal(size=(1, 4, 4, 2)))
+        check_grads(lambda p, a, b: nnx.merge(gdef2, p)(a, b), (st2, h, x), order=1, modes=["rev"],
+                    atol=1e-4, rtol=1e-4, eps=1e-6)
+    m = shift_window_mask(4, 6, 2)
+    assert m.shape == (4, 6, 6) and set(np.unique(m)) == {0.0, -100.0}
+    assert np.all(m[0] == 0)  # the top-left window is one region
+
+
+def test_window_attention_is_local_and_shift_moves_it():
+    from ematch_jax.model.attention import attend
+
+    rng = np.random.default_rng(1)
+    q, k, v = (jnp.asarray(rng.normal(size=(1, 8, 8, 4)).astype(np.float32)) for _ in range(3))
+    base = attend(q, k, v, splits=2, shift=False)
+    v2 = v.at[0, 7, 7].add(10.0)  # bottom-right window only
+    out = attend(q, k, v2, splits=2, shift=False)
+    changed = np.abs(np.asarray(out - base)).max(axis=-1)[0] > 1e-6
+    assert changed[4:, 4:].all() and not changed[:4].any() and not changed[:, :4].any()
+    full = attend(q, k, v2, splits=1, shift=False)
+    assert (np.abs(np.asarray(full - attend(q, k, v, splits=1, shift=False))).max(axis=-1) > 1e-6).all()
