@@ -94,7 +94,8 @@ def make_train_step(
     def one_update(params, opt_state, batch, task):
         def objective(p):
             preds = apply_fn(graphdef, p, batch["v0"], batch["v1"], task=task, train=True)
-            loss, aux = loss_fns[task](preds.astype(jnp.float32), batch[task], batch["valid"], gamma=gamma, max_value=max_value)
+            preds = preds.astype(jnp.promote_types(preds.dtype, jnp.float32))  # bf16 -> f32; f64 stays
+            loss, aux = loss_fns[task](preds, batch[task], batch["valid"], gamma=gamma, max_value=max_value)
             return loss, aux
 
         (loss, aux), grads = jax.value_and_grad(objective, has_aux=True)(params)
