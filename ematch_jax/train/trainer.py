@@ -85,15 +85,12 @@ def check_or_write_config(workdir: Path, cfg: TrainConfig, model_cfg) -> bool:
 
 
 def init_model(model_cfg, seed: int):
-    """``(graphdef, params)`` of a fresh ``EMatch(model_cfg)``, the initialisers run under ``jax.jit``."""
-    import jax
+    """``(graphdef, params)`` of a fresh ``EMatch(model_cfg)`` (the model's own, host-side initialisers)."""
     from flax import nnx
 
     from ematch_jax.model import EMatch
 
-    graphdef, _ = nnx.split(nnx.eval_shape(lambda: EMatch(model_cfg, rngs=nnx.Rngs(seed))))
-    params = jax.jit(lambda: nnx.split(EMatch(model_cfg, rngs=nnx.Rngs(seed)))[1])()
-    return graphdef, params
+    return nnx.split(EMatch(model_cfg, rngs=nnx.Rngs(seed)))
 
 
 def restore_from_model_dir(params, source_dir, tasks) -> tuple[Any, dict]:

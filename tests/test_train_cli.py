@@ -1,0 +1,91 @@
+"""The train command and config plumbing: recipes, --set, resume safety, cross-task initialisation."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from ematch_jax.cli import main
+from ematch_jax.train.recipes import RECIPES, apply_overrides, get_recipe, parse_value
+
+
+def test_recipes_match_the_release():
+    s1, s2 = get_recipe("paper-stage1"), get_recipe("paper-stage2")
+    assert (s1.steps, s1.crop, s1.batch_size, s1.lr, s1.pct_start) == (400_000, (288, 384), 4, 3e-4, 0.01)
+    assert (s2.steps, s2.crop, s2.batch_size, s2.lr, s2.pct_start) == (150_000, (480, 640), 1, 1e-5, 0.0)
+    assert s1.schedule_total == 410_000 and s1.replace(mode="unified").schedule_total == 420_000
+    assert (s1.weight_decay, s1.grad_clip, s1.gamma) == (0.01, 1.0, 0.8)
+    tiny = get_recipe("tiny")
+    assert tiny.model_preset == "tiny" and tiny.schedule_total == tiny.steps and set(RECIPES) == {"paper-stage1", "paper-stage2", "tiny"}
+    assert get_recipe("tiny", mode="unified").model_config().tasks == ("flow", "disparity")
+    assert get_recipe("tiny", mode="disparity").model_config().tasks == ("disparity",)
+
+
+def test_set_overrides_parse_and_reach_the_model():
+    cfg = apply_overrides(get_recipe("tiny"), ["crop=64x96", "lr=1e-4", "model.use_sca=false", "model.remat=true",
+                                                "model.dtype=bfloat16", "val_max_samples=null", "loss_flow=l2"])
+    assert cfg.crop == (64, 96) and cfg.lr == 1e-4 and cfg.val_max_samples is None and cfg.loss_flow == "l2"
+    m = cfg.model_config()
+    assert (m.use_sca, m.remat, m.dtype) == (False, True, "bfloat16")
+    assert parse_value("[1, 2]") == [1, 2] and parse_value("abc") == "abc" and parse_value("True") is True
+    with pytest.raises(ValueError, match="unknown training setting"):
+        apply_overrides(cfg, ["learning_rate=1"])
+    with pytest.raises(ValueError, match="no field"):
+        apply_overrides(cfg, ["model.nonsense=1"])
+
+
+def test_print_config_and_clear_errors(tmp_path, capsys):
+    rc = main(["train", "--data", str(tmp_path), "--task", "unified", "--workdir", str(tmp_path / "w"), "--steps", "7",
+               "--set", "model.use_ffn=false", "--print-config"])
+    assert rc == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["train"]["mode"] == "unified" and doc["train"]["steps"] == 7 and doc["model"]["use_ffn"] is False
+    rc = main(["train", "--data", str(tmp_path), "--task", "flow", "--workdir", str(tmp_path / "w"), "--set", "bogus=1"])
+    assert rc == 1 and "unknown training setting" in capsys.readouterr().err
+
+
+def test_changed_settings_refuse_to_resume(tmp_path, capsys):
+    from ematch_jax.train.trainer import check_or_write_config
+
+    cfg = get_recipe("tiny", data=str(tmp_path), workdir=str(tmp_path / "w"))
+    (tmp_path / "w").mkdir()
+    assert check_or_write_config(tmp_path / "w", cfg, cfg.model_config()) is False
+    # safe changes (intervals) are accepted
+    assert check_or_write_config(tmp_path / "w", cfg.replace(log_every=3), cfg.model_config()) is True
+    rc = main(["train", "--data", str(tmp_path), "--task", "flow", "--workdir", str(tmp_path / "w"), "--set", "lr=1e-3"])
+    err = capsys.readouterr().err
+    assert rc == 1 and "lr: 0.0004 -> 0.001" in err and "Traceback" not in err
+    rc = main(["train", "--data", str(tmp_path), "--task", "flow", "--workdir", str(tmp_path / "w"), "--set", "model.num_blocks=1"])
+    assert rc == 1 and "num_blocks" in capsys.readouterr().err
+
+
+def test_cross_task_init_restores_shared_parts(tmp_path):
+    from flax import nnx
+
+    from ematch_jax.checkpoint import flatten_params, save_model
+    from ematch_jax.errors import CheckpointError
+    from ematch_jax.model import get_config
+    from ematch_jax.train.trainer import init_model, restore_from_model_dir
+
+    src_cfg = get_config("tiny", tasks=("disparity",))
+    _, src = init_model(src_cfg, seed=1)
+    save_model(tmp_path / "disp", src_cfg, src)
+    _, params = init_model(get_config("tiny", tasks=("flow",)), seed=2)
+    before = {k: np.asarray(v) for k, v in flatten_params(nnx.to_pure_dict(params)).items()}
+    params, report = restore_from_model_dir(params, tmp_path / "disp", ("flow",))
+    after = {k: np.asarray(v) for k, v in flatten_params(nnx.to_pure_dict(params)).items()}
+    srcf = {k: np.asarray(v) for k, v in flatten_params(nnx.to_pure_dict(src)).items()}
+    assert {"backbone", "transformer", "upsampler"} <= set(report["restored"])
+    assert set(report["fresh"]) == {"refine_proj_flow", "refine_flow"}
+    for k in after:
+        if k.startswith(("refine_flow", "refine_proj_flow")):
+            np.testing.assert_array_equal(after[k], before[k])
+        else:
+            np.testing.assert_array_equal(after[k], srcf[k])
+    assert any(k.startswith("refine_disparity") for k in report["unused_source_tensors"])
+    # a model of another size is refused, not half-loaded
+    big = get_config("tiny", feature_channels=48, tasks=("flow",))
+    _, other = init_model(big, seed=0)
+    with pytest.raises(CheckpointError, match="shared parameters do not match"):
+        restore_from_model_dir(other, tmp_path / "disp", ("flow",))
