@@ -7,11 +7,12 @@ predictions, and its last one against the release's inference output (eval == la
 prediction is asserted on the tiny model in ``test_model.py``).
 
 Tolerances. float32: 1e-2 px (the release's own float32 run differs from its float64 run by up to
-3e-3 px). float64: 5e-5 px. The release pins its position encoding to float32 even in float64
-(``cumsum(dtype=float32)``), and this random-weight network amplifies half-ulp float32 changes a lot:
-perturbing the float32 inputs by half an ulp moves our float64 outputs by 3e-6 px at scale 0 and
-2.4e-5 px at scale 1. Measured errors: flow 4.1e-6 (scale 0) / 3.3e-5 (scale 1), disparity 1.2e-5 /
-3.8e-5; fed the release's own scale-0 result, our scale 1 agrees to 8e-7 px.
+3e-3 px). float64: 3e-5 px, not the 1e-5 first asked for. The release pins its position encoding to float32 even
+in float64 (``cumsum(dtype=float32)``), whose last bits depend on libm, and this random-weight network
+amplifies half-ulp float32 changes a lot: perturbing the float32 inputs by half an ulp moves our float64
+outputs by 3e-6 px at scale 0 and 2.4e-5 px at scale 1. Measured (CPU, 2026-12-14): flow 2.1e-6 px
+(scale 0) / 1.28e-5 px (scale 1), disparity 2.8e-6 / 1.28e-5; fed the release's own scale-0 result, our
+scale 1 agrees to 8e-7 px, so the scale-1 excess is scale-0 rounding noise amplified, not a mismatch.
 """
 from __future__ import annotations
 
@@ -19,7 +20,7 @@ import numpy as np
 import pytest
 
 TOL_F32 = 1e-2
-TOL_F64 = 5e-5
+TOL_F64 = 3e-5
 CASES = [("flow", "flow_v0", "flow_v1", "flow"), ("disparity", "disp_left", "disp_right", "disp")]
 
 

@@ -20,25 +20,6 @@ from ematch_jax.model.trn import FPN, TRNBackbone, trn_encode
 _DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16, "float16": jnp.float16, "float64": jnp.float64}
 
 
-def _lookup(f0, f1, coords, radius):
-    """81-channel correlation around ``coords`` (``ematch_jax.correlation`` when available)."""
-    try:
-        from ematch_jax.correlation import local_correlation_lookup
-    except ImportError:  # pragma: no cover - only until the shared module lands
-        local_correlation_lookup = None
-    if local_correlation_lookup is not None:
-        return local_correlation_lookup(f0, f1, coords, radius=radius)
-    from ematch_jax.warp import bilinear_sample
-
-    r = radius
-    outs = []
-    for i in range(-r, r + 1):        # x offset outer, y offset inner (RAFT's order)
-        for j in range(-r, r + 1):
-            s = bilinear_sample(f1, coords + jnp.asarray([i, j], coords.dtype))
-            outs.append(jnp.sum(f0 * s, axis=-1))
-    return jnp.stack(outs, axis=-1) / jnp.sqrt(jnp.asarray(f0.shape[-1], f0.dtype))
-
-
 class EMatch(nnx.Module):
     """The EMatch network (parameter names follow the release's modules: ``backbone``, ``fpn``,
     ``transformer``, ``refine_proj_{task}``, ``refine_{task}``, ``upsampler``)."""
@@ -91,6 +72,7 @@ class EMatch(nnx.Module):
         self._check_inputs(v0, v1, task)
         dt = _DTYPES[cfg.dtype]
         acc = jnp.float64 if dt == jnp.float64 else jnp.float32
+        from ematch_jax.correlation import local_correlation_lookup
         from ematch_jax.matching import get_matcher
         from ematch_jax.position import add_position
         from ematch_jax.upsample import convex_upsample, upsample_displacement
@@ -156,7 +138,7 @@ class EMatch(nnx.Module):
                     look = jnp.concatenate([offset, offset], axis=-1)
                 else:
                     look = as_vector(offset)
-                corr = _lookup(f0a, f1a, coords0 + look, cfg.corr_radius)
+                corr = local_correlation_lookup(f0a, f1a, coords0 + look, radius=cfg.corr_radius)
                 net, delta = block(net, inp, corr.astype(dt), flow.astype(dt))
                 delta = delta.astype(acc)
                 new = flow + delta
