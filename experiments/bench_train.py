@@ -1,0 +1,169 @@
+"""Benchmark of the train step: time per step, FLOPs, peak memory; prints JSON.
+
+    python experiments/bench_train.py                       # paper model, 288x384, batch 1, flow + disparity
+    python experiments/bench_train.py --quick               # smoke test: tiny model at 64x64
+    python experiments/bench_train.py --set remat=true --set dtype=bfloat16
+
+Per task: the compiled step's FLOPs (``cost_analysis``), compile seconds, the median step time after
+compilation (full optimiser update included: forward, backward, clipping, AdamW), achieved FLOP/s,
+``compiled.memory_analysis()`` (temp + argument + output bytes) and the process's peak resident set.
+The machine's fp32 matmul FLOP/s is measured in the same run (a jitted 2048^2 matmul, median), so
+``flops / peak`` is the step time this machine would need at its matmul speed.
+Targets (issue 4): at most half of the release's 17.8 s (flow) / 24.3 s (disparity) per step on the 2-core CPU.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import statistics
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+RELEASE_SECONDS = {"flow": 17.8, "disparity": 24.3}
+
+
+def matmul_flops(n: int = 2048, repeats: int = 5) -> float:
+    import jax
+    import jax.numpy as jnp
+
+    a = jnp.asarray(jax.random.normal(jax.random.PRNGKey(0), (n, n), jnp.float32))
+    f = jax.jit(lambda x: x @ x)
+    f(a).block_until_ready()
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        f(a).block_until_ready()
+        times.append(time.perf_counter() - t)
+    return 2.0 * n**3 / statistics.median(times)
+
+
+def _cost(compiled) -> float | None:
+    try:
+        ca = compiled.cost_analysis()
+    except Exception:  # noqa: BLE001
+        return None
+    if isinstance(ca, (list, tuple)):
+        ca = ca[0] if ca else {}
+    return float(ca.get("flops", 0.0)) if ca else None
+
+
+def _memory(compiled) -> dict | None:
+    try:
+        m = compiled.memory_analysis()
+    except Exception:  # noqa: BLE001
+        return None
+    if m is None:
+        return None
+    out = {}
+    for k in ("temp_size_in_bytes", "argument_size_in_bytes", "output_size_in_bytes", "generated_code_size_in_bytes"):
+        if hasattr(m, k):
+            out[k] = int(getattr(m, k))
+    return out
+
+
+def bench_task(task: str, preset: str, height: int, width: int, batch: int, repeats: int, overrides: dict) -> dict:
+    import jax
+    import numpy as np
+
+    from ematch_jax.model import get_config
+    from ematch_jax.train.optim import make_optimizer, onecycle_schedule
+    from ematch_jax.train.sharding import make_mesh, put_batch
+    from ematch_jax.train.state import TrainState
+    from ematch_jax.train.step import jit_train_step, make_train_step
+    from ematch_jax.train.trainer import init_model
+
+    cfg = get_config(preset, tasks=(task,), **overrides)
+    graphdef, params = init_model(cfg, 0)
+    sched = onecycle_schedule(410_000, 3e-4, pct_start=0.01)
+    tx = make_optimizer(sched)
+    step = make_train_step(graphdef, tx, updates=(task,), schedule=sched)
+    mesh = make_mesh(1)
+    state = TrainState.create(params, tx)
+    jitted, sh = jit_train_step(step, mesh, state)
+    state = jax.device_put(state, sh)
+    rng = np.random.default_rng(0)
+    b = {"v0": rng.normal(size=(batch, height, width, cfg.bins)).astype(np.float32),
+         "v1": rng.normal(size=(batch, height, width, cfg.bins)).astype(np.float32),
+         "valid": rng.random((batch, height, width)) > 0.3}
+    b[task] = (rng.normal(scale=5, size=(batch, height, width, 2)) if task == "flow"
+               else np.abs(rng.normal(scale=10, size=(batch, height, width)))).astype(np.float32)
+    b = put_batch(b, mesh)
+    t = time.perf_counter()
+    compiled = jitted.lower(state, b, None).compile()
+    compile_s = time.perf_counter() - t
+    times = []
+    for _ in range(repeats + 1):
+        t = time.perf_counter()
+        state, m = compiled(state, b, None)
+        jax.block_until_ready(m)
+        times.append(time.perf_counter() - t)
+    median = statistics.median(times[1:]) if repeats > 0 else times[0]
+    flops = _cost(compiled)
+    return {
+        "task": task,
+        "parameters": int(sum(x.size for x in jax.tree.leaves(params))),
+        "compile_s": compile_s,
+        "step_s_median": median,
+        "step_s_all": times,
+        "flops": flops,
+        "achieved_flops_per_s": (flops / median) if flops else None,
+        "memory_analysis": _memory(compiled),
+        "loss": float(m[f"{task}/loss"]),
+        "release_step_s": RELEASE_SECONDS[task] if preset == "paper" and (height, width, batch) == (288, 384, 1) else None,
+    }
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--preset", default="paper")
+    ap.add_argument("--height", type=int, default=288)
+    ap.add_argument("--width", type=int, default=384)
+    ap.add_argument("--batch", type=int, default=1)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--tasks", default="flow,disparity")
+    ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE",
+                    help="model config override, e.g. remat=true, dtype=bfloat16")
+    ap.add_argument("--quick", action="store_true", help="smoke test: tiny model, 64x64, 1 repeat")
+    args = ap.parse_args(argv)
+    if args.quick:
+        args.preset, args.height, args.width, args.repeats = "tiny", 64, 64, 1
+    from ematch_jax.train.recipes import parse_value
+
+    overrides = {}
+    for item in args.overrides:
+        k, v = item.split("=", 1)
+        overrides[k.removeprefix("model.")] = parse_value(v)
+    import jax
+
+    peak = matmul_flops()
+    out = {
+        "benchmark": "train_step",
+        "device": str(jax.devices()[0]),
+        "devices": len(jax.devices()),
+        "jax": jax.__version__,
+        "preset": args.preset,
+        "input": [args.batch, args.height, args.width],
+        "overrides": overrides,
+        "matmul_fp32_flops_per_s": peak,
+        "tasks": {},
+    }
+    for task in args.tasks.split(","):
+        r = bench_task(task, args.preset, args.height, args.width, args.batch, args.repeats, overrides)
+        if r["flops"]:
+            r["flops_over_peak_s"] = r["flops"] / peak
+            r["step_over_flops_bound"] = r["step_s_median"] / r["flops_over_peak_s"]
+        if r["release_step_s"]:
+            r["speedup_vs_release"] = r["release_step_s"] / r["step_s_median"]
+            r["target_met"] = r["step_s_median"] <= 0.5 * r["release_step_s"]
+        out["tasks"][task] = r
+    out["peak_rss_bytes"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+    print(json.dumps(out, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
