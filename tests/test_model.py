@@ -47,6 +47,7 @@ def test_config_roundtrip_and_presets():
     (dict(dtype="int8"), "dtype"),
     (dict(matchers={"flow": ("global_2d", "nope"), "disparity": ("global_1d", "local_1d")}), "unknown matcher"),
     (dict(num_heads=2), "num_heads"),
+    (dict(precision="fast"), "precision"),
 ])
 def test_config_validation(overrides, match):
     with pytest.raises(ValueError, match=match):
@@ -129,7 +130,7 @@ def test_ablation_switches_build_and_run(switch):
 
 
 def test_bfloat16_compute_float32_params():
-    model = EMatch(get_config("tiny", dtype="bfloat16", tasks=("flow",)), rngs=nnx.Rngs(0))
+    model = EMatch(get_config("tiny", dtype="bfloat16", tasks=("flow",), precision="default"), rngs=nnx.Rngs(0))
     assert all(x.dtype == jnp.float32 for x in jax.tree.leaves(nnx.state(model, nnx.Param)))
     fn, params = _jit_forward(model, "flow", False)
     out = fn(params, *_inputs())

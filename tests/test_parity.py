@@ -84,7 +84,8 @@ def _check(out, parity, key, task, suffix, tol):
 @pytest.mark.parametrize("task,a,b,key", CASES, ids=[c[0] for c in CASES])
 def test_parity_float32(official, parity_npz, task, a, b, key):
     _, cfg, params = official
-    out = _run(cfg, params, parity_npz, a, b, task, x64=False)
+    # 'highest': no TF32 when this runs on a GPU (no effect on CPU)
+    out = _run(cfg.replace(precision="highest"), params, parity_npz, a, b, task, x64=False)
     _check(out, parity_npz, key, task, "", TOL_F32)
 
 

@@ -46,7 +46,10 @@ class EMatchConfig:
       (False: the second layer of a block attends to its own view), ``use_ffn``, ``use_position``,
       ``use_refinement`` (False: matching only).
     - ``dtype``: compute dtype (params stay float32; ``float64`` needs ``jax.enable_x64``);
-      ``remat``: rematerialise the TRN steps and the attention blocks in the backward pass.
+      ``remat``: rematerialise the TRN steps and the attention blocks in the backward pass;
+      ``precision``: ``None`` (the backend's default, TF32 on recent NVIDIA GPUs) or
+      ``'highest'`` / ``'high'`` / ``'default'`` for every conv and matmul of the forward (use
+      ``'highest'`` to reproduce the release's float32 numbers on a GPU).
     """
 
     bins: int = 15
@@ -80,6 +83,7 @@ class EMatchConfig:
     use_refinement: bool = True
     dtype: str = "float32"
     remat: bool = False
+    precision: str | None = None
 
     def __post_init__(self):
         for name in ("trn_dims", "attn_splits", "match_radius", "motion_channels", "tasks"):
@@ -136,6 +140,8 @@ class EMatchConfig:
             bad(f"tasks must be a non-empty subset of {TASKS}, got {self.tasks}")
         if self.compat not in COMPAT:
             bad(f"compat must be one of {COMPAT}, got {self.compat!r}")
+        if self.precision not in (None, "default", "high", "highest"):
+            bad(f"precision must be None, 'default', 'high' or 'highest', got {self.precision!r}")
         if self.dtype not in DTYPES:
             bad(f"dtype must be one of {DTYPES}, got {self.dtype!r}")
         if self.bins < 1 or self.groups < 1 or (self.use_trn and self.bins % self.groups):

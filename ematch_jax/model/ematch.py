@@ -68,8 +68,14 @@ class EMatch(nnx.Module):
 
     # ---------------------------------------------------------------- forward
     def __call__(self, v0, v1, *, task: str = "flow", train: bool = False):
-        cfg = self.cfg
         self._check_inputs(v0, v1, task)
+        if self.cfg.precision is None:
+            return self._forward(v0, v1, task, train)
+        with jax.default_matmul_precision(self.cfg.precision):
+            return self._forward(v0, v1, task, train)
+
+    def _forward(self, v0, v1, task, train):
+        cfg = self.cfg
         dt = _DTYPES[cfg.dtype]
         acc = jnp.float64 if dt == jnp.float64 else jnp.float32
         from ematch_jax.correlation import local_correlation_lookup
