@@ -18,7 +18,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 ARGS = ["--task", "flow", "--recipe", "tiny", "--steps", "6", "--batch-size", "2", "--no-progress",
         "--set", "crop=64x64", "--set", "ckpt_every=2", "--set", "val_every=0", "--set", "log_every=1",
-        "--set", "model.num_blocks=1", "--set", "tensorboard=false"]
+        "--set", "model.num_blocks=1", "--set", "model.multi_scale=false", "--set", "tensorboard=false"]
 
 
 def _env(cache: Path) -> dict:

@@ -27,7 +27,7 @@ SCRIPT = textwrap.dedent(
     from ematch_jax.train.trainer import init_model
 
     # float64, so that the only difference left (the order of the cross-device reductions) is ~1e-15
-    cfg = get_config("tiny", num_blocks=1, tasks=("flow",), dtype="float64")
+    cfg = get_config("tiny", num_blocks=1, multi_scale=False, tasks=("flow",), dtype="float64")
     graphdef, params = init_model(cfg, 0)
     params = jax.tree.map(lambda x: np.asarray(x, np.float64), jax.device_get(params))  # host copy per mesh
     sched = onecycle_schedule(100, 4e-4, pct_start=0.05)

@@ -18,7 +18,9 @@ the coordinator address, process count and id from the cluster environment (SLUR
 processes' devices. Each process loads only its slice of every global batch (``global_batch //
 process_count`` samples, see :func:`local_batch_size`) and :func:`put_batch` assembles the global array
 with ``jax.make_array_from_process_local_data``; the global batch size must be divisible by the number
-of devices. Checkpoints are written collectively by Orbax (every process calls save; process 0 writes
+of devices. Each process's loader draws from its own seed (``seed + 104729 * process_index``), so the
+data order of a multi-host run depends on the number of processes (a single-process run's does not
+depend on its number of devices). Checkpoints are written collectively by Orbax (every process calls save; process 0 writes
 the metadata), TensorBoard/JSON logs only by process 0.
 """
 from __future__ import annotations
