@@ -89,3 +89,31 @@ def test_cross_task_init_restores_shared_parts(tmp_path):
     _, other = init_model(big, seed=0)
     with pytest.raises(CheckpointError, match="shared parameters do not match"):
         restore_from_model_dir(other, tmp_path / "disp", ("flow",))
+
+
+def test_unified_loop_validates_checkpoints_and_exports(tmp_path):
+    """The loop itself (unified mode, validation, best/last, logs, resume no-op), on a fast stand-in network."""
+    from flax import nnx
+
+    from _train_standin import StandIn, forward
+    from ematch_jax.data.synth import write_dataset
+    from ematch_jax.train.logging import read_metrics
+    from ematch_jax.train.trainer import train
+
+    data = tmp_path / "data"
+    write_dataset(data, sequences=2, seed=1, height=32, width=64, duration_s=0.6, test_sequences=0)
+    init = lambda cfg, seed: nnx.split(StandIn(rngs=nnx.Rngs(seed)))  # noqa: E731
+    cfg = get_recipe("tiny", mode="unified", data=str(data), workdir=str(tmp_path / "w"), steps=4, batch_size=2,
+                     crop=(32, 32), val_every=2, val_max_samples=2, ckpt_every=2, log_every=1, progress=False)
+    s = train(cfg, apply_fn=forward, init_fn=init)
+    assert s["steps"] == 4 and not s["resumed"]
+    assert {"flow/loss", "disparity/loss", "lr", "samples_per_s"} <= set(s["final"])
+    assert s["val"]["flow/EPE"] >= 0 and s["val"]["disparity/MAE"] >= 0 and s["best"]["step"] in (2, 4)
+    assert (tmp_path / "w" / "export" / "last" / "config.json").exists()
+    assert (tmp_path / "w" / "export" / "best" / "config.json").exists()
+    recs = read_metrics(tmp_path / "w")
+    assert [r["step"] for r in recs if r["kind"] == "val"] == [2, 4]
+    assert sorted(p.name for p in (tmp_path / "w" / "checkpoints").iterdir() if p.name.isdigit()) == ["2", "4"]
+    assert json.loads((tmp_path / "w" / "config.json").read_text())["model"]["tasks"] == ["flow", "disparity"]
+    again = train(cfg, apply_fn=forward, init_fn=init)  # rerun: restores step 4, nothing left to do
+    assert again["resumed"] and again["start_step"] == 4 and again["steps"] == 4

@@ -232,12 +232,14 @@ def train(
     *,
     data_fn: Callable[[TrainConfig, str, str], Any] | None = None,
     apply_fn: Callable | None = None,
+    init_fn: Callable | None = None,
     stop_after: int | None = None,
 ) -> dict:
     """Train (or resume) the run described by ``config``; returns a summary dict.
 
     ``data_fn(cfg, task, split)`` returns a dataset (default: ``DSECFlow``/``DSECDisparity`` under
-    ``cfg.data``); ``apply_fn`` replaces ``ematch_jax.model.forward`` (tests); ``stop_after`` ends the
+    ``cfg.data``); ``apply_fn`` replaces ``ematch_jax.model.forward`` and ``init_fn(model_cfg, seed) ->
+    (graphdef, params)`` replaces :func:`init_model` (tests, other networks); ``stop_after`` ends the
     process's work after that many steps of this call without it counting as the end of training (tests).
 
     Summary: ``workdir``, ``mode``, ``steps``, ``start_step``, ``final`` (last logged train metrics),
@@ -277,7 +279,7 @@ def train(
 
     # ---- model, optimiser, state
     t_setup = time.perf_counter()
-    graphdef, params = init_model(model_cfg, cfg.seed)
+    graphdef, params = (init_fn or init_model)(model_cfg, cfg.seed)
     schedule = onecycle_schedule(
         cfg.schedule_total, cfg.lr, pct_start=cfg.pct_start, div_factor=cfg.div_factor,
         final_div_factor=cfg.final_div_factor, updates_per_step=len(cfg.tasks),
@@ -333,7 +335,10 @@ def train(
         loaders[task] = make_loader(ds, cfg, task, local_bs, seed)
         if cfg.val_every > 0:
             try:
-                val_sets[task] = data_fn(cfg, task, "val")
+                vs = data_fn(cfg, task, "val")
+                if hasattr(vs, "__len__") and len(vs) == 0:
+                    raise DataError(f"{cfg.data}: the val split of {task} is empty")
+                val_sets[task] = vs
             except DataError as e:
                 _say(main, f"no {task} validation ({e}); validation skipped")
     validator = make_validator(graphdef, model_cfg, apply_fn) if val_sets else None
@@ -404,7 +409,10 @@ def train(
                 mean = {k: float(np.mean([w[k] for w in vals])) for k in vals[0]}
                 dt = time.perf_counter() - t_window
                 mean["samples_per_s"] = len(vals) * cfg.batch_size * len(cfg.tasks) / max(dt, 1e-9)
-                skipped += int(sum(sum(w[k] for k in w if k.endswith("/skipped")) for w in vals))
+                new_skips = int(sum(sum(w[k] for k in w if k.endswith("/skipped")) for w in vals))
+                if new_skips:
+                    _say(main, f"warning: {new_skips} update(s) skipped before step {step}: non-finite loss or gradient")
+                skipped += new_skips
                 mean["skipped_total"] = skipped
                 log.write(step, "train", mean)
                 last_train = mean
@@ -414,11 +422,10 @@ def train(
                 post["sps"] = f"{mean['samples_per_s']:.1f}"
                 bar.set_postfix(post)
                 window, t_window = [], time.perf_counter()
-            validated = improved = False
+            improved = False
             if validator is not None and (step % cfg.val_every == 0 or step == cfg.steps):
                 t0 = time.perf_counter()
                 last_val, improved, host_params = run_validation(step)
-                validated = True
                 timing["validation"] += time.perf_counter() - t0
                 t0 = time.perf_counter()
                 if main:
@@ -431,7 +438,6 @@ def train(
                 meta = {"step": step, "best_score": best_score, "best_step": best_step, "mode": cfg.mode}
                 ckpts.save(step, state, meta, best=improved)
                 timing["checkpoint"] += time.perf_counter() - t0
-            del validated
     finally:
         bar.close()
         for it in iters.values():
@@ -449,8 +455,6 @@ def train(
     if step >= cfg.steps and main:
         host_params = _host(state.params)
         exports["last"] = str(export_model(workdir, "last", model_cfg, host_params, _export_meta(cfg, step, last_val)))
-        if "best" not in exports and not val_sets:
-            pass
     log.close()
     best_dir = workdir / "export" / "best"
     summary = {
