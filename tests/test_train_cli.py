@@ -104,7 +104,8 @@ def test_unified_loop_validates_checkpoints_and_exports(tmp_path):
     write_dataset(data, sequences=2, seed=1, height=32, width=64, duration_s=0.6, test_sequences=0)
     init = lambda cfg, seed: nnx.split(StandIn(rngs=nnx.Rngs(seed)))  # noqa: E731
     cfg = get_recipe("tiny", mode="unified", data=str(data), workdir=str(tmp_path / "w"), steps=4, batch_size=2,
-                     crop=(32, 32), val_every=2, val_max_samples=2, ckpt_every=2, log_every=1, progress=False)
+                     crop=(32, 32), val_every=2, val_max_samples=2, ckpt_every=2, log_every=1, progress=False,
+                     compile_cache="")  # no persistent-cache side effect on the test process
     s = train(cfg, apply_fn=forward, init_fn=init)
     assert s["steps"] == 4 and not s["resumed"]
     assert {"flow/loss", "disparity/loss", "lr", "samples_per_s"} <= set(s["final"])
