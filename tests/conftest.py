@@ -36,3 +36,55 @@ def parity_npz():
 @pytest.fixture(scope="session")
 def official_weights_path() -> Path:
     return official_fixture("weights.pth")
+
+
+def fresh_tiny_params(cfg, seed=0):
+    """Parameters of a freshly initialised model: shapes from ``nnx.eval_shape`` (no initialiser runs),
+    values drawn here (fan-in scaled normal weights, zero vectors)."""
+    import math
+
+    import jax
+    import numpy as np
+    from flax import nnx
+
+    from ematch_jax.model import EMatch
+
+    _, state = nnx.split(nnx.eval_shape(lambda: EMatch(cfg, rngs=nnx.Rngs(seed))))
+    rng = np.random.default_rng(seed)
+
+    def fill(x):
+        if len(x.shape) < 2:
+            return np.zeros(x.shape, x.dtype)
+        return (rng.normal(size=x.shape) / math.sqrt(math.prod(x.shape[:-1]))).astype(x.dtype)
+
+    return jax.tree_util.tree_map(fill, state)
+
+
+@pytest.fixture(scope="module")
+def tiny_model_dir(tmp_path_factory):
+    """A model directory of a freshly initialised tiny model (one attention block)."""
+    from ematch_jax.checkpoint import save_model
+    from ematch_jax.model import get_config
+
+    cfg = get_config("tiny", num_blocks=1)
+    return save_model(tmp_path_factory.mktemp("model") / "tiny", cfg, fresh_tiny_params(cfg))
+
+
+@pytest.fixture(scope="module")
+def cached_predictors():
+    """``Predictor.from_checkpoint`` memoised per path for one test module, so each (task, shape) compiles once."""
+    from ematch_jax.inference import Predictor
+
+    real = Predictor.from_checkpoint.__func__
+    cache = {}
+
+    def from_checkpoint(cls, path, x64=False):
+        key = (str(path), bool(x64))
+        if key not in cache:
+            cache[key] = real(cls, path, x64=x64)
+        return cache[key]
+
+    mp = pytest.MonkeyPatch()
+    mp.setattr(Predictor, "from_checkpoint", classmethod(from_checkpoint))
+    yield cache
+    mp.undo()
