@@ -54,9 +54,8 @@ SCRIPT = textwrap.dedent(
         out[n] = {"metrics": {k: float(v) for k, v in m.items()}, "params": flat}
     # the FSDP rule is the same step with sharded parameters
     mesh = make_mesh(8)
-    sh = tree_shardings(mesh, TrainState.create(params, tx), "fsdp")
-    sharded = [s for s in jax.tree.leaves(sh) if s.spec != P()]
-    out["fsdp_sharded_leaves"] = len(sharded)
+    sh = tree_shardings(mesh, {"big": np.zeros((512, 256), np.float32), "small": np.zeros((3, 8), np.float32)}, "fsdp")
+    out["fsdp_specs"] = {k: list(v.spec) for k, v in sh.items()}
     json.dump(out, sys.stdout)
     """
 )
@@ -77,7 +76,7 @@ def test_eight_devices_equal_one_device():
     assert one["params"].keys() == eight["params"].keys()
     for k in one["params"]:
         np.testing.assert_allclose(np.asarray(eight["params"][k]), np.asarray(one["params"][k]), rtol=1e-9, atol=1e-12, err_msg=k)
-    assert out["fsdp_sharded_leaves"] >= 0
+    assert out["fsdp_specs"] == {"big": ["data", None], "small": []}  # FSDP: large leaves split, small replicated
 
 
 def test_batch_divisibility_is_checked():
