@@ -278,7 +278,6 @@ def _time_weights_numpy(x, y, t, valid, *, bins, height, width):
 
 def _voxel_impl(x, y, t, p, valid, tw, xy, *, bins, height, width, standardize, method):
     import jax.numpy as jnp
-    from jax import lax
 
     if method not in ("packed", "corners"):
         raise ValueError(f"method must be 'packed' or 'corners', got {method!r}")

@@ -36,7 +36,6 @@ overrides the split's choice (any subset of the split's folder).
 from __future__ import annotations
 
 import json
-import os
 import threading
 from pathlib import Path
 

@@ -255,7 +255,6 @@ def train(
     setup_compile_cache(cfg.compile_cache)
 
     import jax
-    from flax import nnx
 
     from ematch_jax.train import sharding as sh
     from ematch_jax.train.checkpointing import TrainCheckpoints, export_model
