@@ -235,6 +235,18 @@ class _DSECBase:
     def sequence_of(self, i: int) -> str:
         return self._seq_of[self._norm(i)]
 
+    def ground_truth(self, i):
+        """Ground truth of sample ``i`` (``{task: ..., "valid": ...}``), or ``None`` where there is none
+        (test split without the synthetic ``test_ground_truth/``)."""
+        i = self._norm(i)
+        gts = self._gt[self._seq_of[i]]
+        if gts is None:
+            return None
+        path = gts[self._row_of[i]]
+        if self.split == "test" and not path.is_file():
+            return None
+        return self._decode_gt(path)
+
     def _norm(self, i) -> int:
         i = int(i)
         n = len(self)
@@ -275,9 +287,6 @@ class _DSECBase:
         seq = self._seq_of[i]
         (c0, a0, b0), (c1, a1, b1) = self.windows(i)
         return self._voxels(seq, c0, a0, b0), self._voxels(seq, c1, a1, b1)
-
-    def ground_truth(self, i: int) -> dict[str, np.ndarray] | None:
-        raise NotImplementedError
 
     def metadata(self, i: int) -> dict:
         raise NotImplementedError
@@ -339,16 +348,10 @@ class DSECFlow(_DSECBase):
         t_from, t_to = int(r[0]), int(r[1])
         return [("left", t_from - self.dt_us, t_from), ("left", t_to - self.dt_us, t_to)]
 
-    def ground_truth(self, i):
+    @staticmethod
+    def _decode_gt(path):
         from ematch_jax.data.gt_png import read_flow_png
 
-        i = self._norm(i)
-        gts = self._gt[self._seq_of[i]]
-        if gts is None:
-            return None
-        path = gts[self._row_of[i]]
-        if self.split == "test" and not path.is_file():
-            return None
         flow, valid = read_flow_png(path)
         return {"flow": flow, "valid": valid}
 
@@ -383,16 +386,10 @@ class DSECDisparity(_DSECBase):
         t = int(self._rows[self._seq_of[i]][self._row_of[i]][0])
         return [("left", t - self.dt_us, t), ("right", t - self.dt_us, t)]
 
-    def ground_truth(self, i):
+    @staticmethod
+    def _decode_gt(path):
         from ematch_jax.data.gt_png import read_disparity_png
 
-        i = self._norm(i)
-        gts = self._gt[self._seq_of[i]]
-        if gts is None:
-            return None
-        path = gts[self._row_of[i]]
-        if self.split == "test" and not path.is_file():
-            return None
         disp, valid = read_disparity_png(path)
         return {"disparity": disp, "valid": valid}
 
