@@ -11,10 +11,10 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
@@ -23,22 +23,7 @@ import numpy as np  # noqa: E402
 from ematch_jax.correlation import METHODS, all_pairs_correlation, local_correlation_lookup, lookup_from_volume  # noqa: E402
 
 
-def temp_mib(fn, args):
-    """XLA's temporary buffer size of the compiled ``fn`` (MiB), where the backend reports it."""
-    try:
-        return round(fn.lower(*args).compile().memory_analysis().temp_size_in_bytes / 2 ** 20, 1)
-    except Exception:  # noqa: BLE001 - not every backend implements memory_analysis
-        return None
-
-
-def timed(fn, args, repeat):
-    jax.block_until_ready(fn(*args))                       # compile
-    times = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        times.append(time.perf_counter() - t0)
-    return 1e3 * float(np.median(times))
+from _bench import temp_mib, timed  # noqa: E402
 
 
 def main():

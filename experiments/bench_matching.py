@@ -11,10 +11,10 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
@@ -23,21 +23,12 @@ import numpy as np  # noqa: E402
 from ematch_jax.matching import get_matcher  # noqa: E402
 
 
-def temp_mib(fn, args):
-    try:
-        return round(fn.lower(*args).compile().memory_analysis().temp_size_in_bytes / 2 ** 20, 1)
-    except Exception:  # noqa: BLE001 - not every backend implements memory_analysis
-        return None
+from _bench import temp_mib  # noqa: E402
+from _bench import timed as _timed  # noqa: E402
 
 
 def timed(fn, args, repeat):
-    jax.block_until_ready(fn(*args))
-    times = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        times.append(time.perf_counter() - t0)
-    return round(1e3 * float(np.median(times)), 3)
+    return round(_timed(fn, args, repeat), 3)
 
 
 def main():
