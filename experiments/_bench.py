@@ -24,3 +24,63 @@ def timed(fn, args, repeat):
         jax.block_until_ready(fn(*args))
         times.append(time.perf_counter() - t0)
     return 1e3 * float(np.median(times))
+
+
+def profile_once(compiled, args, trace_dir: str, top: int = 15, hlo_text: str | None = None) -> dict:
+    """Run ``compiled(*args)`` once under ``jax.profiler.trace`` and sum op time per model stage.
+
+    ``compiled``: a ``jax.stages.Compiled`` or any callable, then with ``hlo_text`` (the compiled
+    program's ``as_text()``, which maps the trace's op names to their ``op_name``).
+
+    Stages are the ``jax.named_scope`` names the model puts on its ops
+    (``ematch_jax.model.ematch.STAGES``), split into forward and backward (``transpose(...)`` in the
+    op name); ops outside every stage count as ``other``. Returns stage seconds, their shares and
+    the ``top`` most expensive ops with their ``op_name``. Op time is summed over threads (parallel
+    ops overlap), so the total can exceed the wall time.
+    """
+    import collections
+    import glob
+    import gzip
+    import json
+    import os
+    import re
+
+    from ematch_jax.model.ematch import STAGES
+
+    names = {}
+    for line in (hlo_text if hlo_text is not None else compiled.as_text()).splitlines():
+        m = re.match(r"\s*(?:ROOT )?%?([\w.\-]+) = .*op_name=\"([^\"]*)\"", line)
+        if m:
+            names[m.group(1)] = m.group(2)
+    t0 = time.perf_counter()
+    with jax.profiler.trace(trace_dir, create_perfetto_trace=True):
+        jax.block_until_ready(compiled(*args))
+    wall = time.perf_counter() - t0
+    files = sorted(glob.glob(f"{trace_dir}/**/perfetto_trace.json.gz", recursive=True), key=os.path.getmtime)
+    if not files:
+        return {"error": f"no perfetto trace written under {trace_dir}"}
+    with gzip.open(files[-1]) as fh:
+        doc = json.load(fh)
+    events = doc["traceEvents"] if isinstance(doc, dict) else doc
+    stage_re = re.compile(r"\b(" + "|".join(STAGES) + r")\b")
+    per_stage, per_op = collections.Counter(), collections.Counter()
+    for e in events:
+        name = e.get("name", "")
+        if e.get("ph") != "X" or name not in names or re.match(r"(while|conditional|call)\b", name):
+            continue
+        dur = e.get("dur", 0) / 1e6
+        op_name = names[name]
+        m = stage_re.search(op_name)
+        direction = "bwd" if "transpose(" in op_name else "fwd"
+        per_stage[f"{m.group(1) if m else 'other'}:{direction}"] += dur
+        per_op[f"{name} [{op_name[-90:]}]"] += dur
+    total = sum(per_stage.values())
+    return {
+        "wall_s_with_tracing": round(wall, 3),
+        "op_seconds_total": round(total, 3),
+        "note": "op time summed over threads (parallel ops overlap)",
+        "stages_s": {k: round(v, 3) for k, v in per_stage.most_common()},
+        "stages_share": {k: round(v / total, 3) for k, v in per_stage.most_common()} if total else {},
+        "top_ops_s": {k: round(v, 4) for k, v in per_op.most_common(top)},
+        "trace": files[-1],
+    }

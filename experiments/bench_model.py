@@ -26,6 +26,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+import _bench  # noqa: E402  (this folder)
+
 
 def random_params(cfg, seed: int = 0) -> dict:
     """Parameters of ``EMatch(cfg)`` drawn without running its initialisers (shapes from
@@ -91,95 +93,6 @@ def _memory(compiled) -> dict:
     return out
 
 
-# ------------------------------------------------------------------------------------------ profile
-_STAGES = ("trn", "position", "attention", "warp", "match", "refine_proj", "corr_lookup", "refine_update",
-           "upsampler_mask", "upsample")
-
-
-def _install_scopes() -> None:
-    """Wrap the model's stages in ``jax.named_scope`` so that compiled ops carry a stage name."""
-    import functools
-
-    import jax
-
-    import ematch_jax.matching as matching
-    import ematch_jax.model.ematch as em
-    import ematch_jax.position as position
-    import ematch_jax.upsample as upsample
-    import ematch_jax.warp as warp
-    from ematch_jax.model.attention import FeatureTransformer
-    from ematch_jax.model.refinement import ContextProjection, UpdateBlock, Upsampler
-
-    def scoped(fn, name):
-        @functools.wraps(fn)
-        def inner(*a, **k):
-            with jax.named_scope(name):
-                return fn(*a, **k)
-        return inner
-
-    em.trn_encode = scoped(em.trn_encode, "trn")
-    em._lookup = scoped(em._lookup, "corr_lookup")
-    get = matching.get_matcher
-    matching.get_matcher = lambda name: scoped(get(name), "match")
-    position.add_position = scoped(position.add_position, "position")
-    warp.warp = scoped(warp.warp, "warp")
-    upsample.convex_upsample = scoped(upsample.convex_upsample, "upsample")
-    upsample.upsample_displacement = scoped(upsample.upsample_displacement, "upsample")
-    for cls, name in ((FeatureTransformer, "attention"), (UpdateBlock, "refine_update"),
-                      (ContextProjection, "refine_proj"), (Upsampler, "upsampler_mask")):
-        cls.__call__ = scoped(cls.__call__, name)
-
-
-def profile_once(compiled, args_, trace_dir: str) -> dict:
-    """One run under ``jax.profiler.trace``; op time summed per model stage (from the ops' name
-    scopes, see :func:`_install_scopes`) and the 15 most expensive compiled ops."""
-    import collections
-    import glob
-    import gzip
-    import re
-
-    import jax
-
-    names = {}
-    for line in compiled.as_text().splitlines():
-        m = re.match(r"\s*(?:ROOT )?%?([\w.\-]+) = .*op_name=\"([^\"]*)\"", line)
-        if m:
-            names[m.group(1)] = m.group(2)
-    t0 = time.perf_counter()
-    with jax.profiler.trace(trace_dir, create_perfetto_trace=True):
-        jax.block_until_ready(compiled(*args_))
-    wall = time.perf_counter() - t0
-    files = sorted(glob.glob(f"{trace_dir}/**/perfetto_trace.json.gz", recursive=True), key=os.path.getmtime)
-    if not files:
-        return {"error": "no perfetto trace written"}
-    doc = json.load(gzip.open(files[-1]))
-    events = doc["traceEvents"] if isinstance(doc, dict) else doc
-    per_stage, per_op = collections.Counter(), collections.Counter()
-    unmapped = 0.0
-    for e in events:
-        name = e.get("name", "")
-        if e.get("ph") != "X" or name not in names or re.match(r"(while|conditional|call)\b", name):
-            if e.get("ph") == "X" and re.match(r"[a-z_]+(\.\d+)?$", name) and name not in names:
-                unmapped += e.get("dur", 0) / 1e6
-            continue
-        dur = e.get("dur", 0) / 1e6
-        parts = names[name].split("/")
-        stage = next((p for p in parts if p in _STAGES), "other")
-        per_stage[stage] += dur
-        per_op[f"{name} [{names[name][-90:]}]"] += dur
-    total = sum(per_stage.values())
-    return {
-        "wall_s_with_tracing": round(wall, 3),
-        "op_seconds_total": round(total, 3),
-        "note": "op time summed over threads (parallel ops overlap), nested while/call bodies counted once",
-        "stages_s": {k: round(v, 3) for k, v in per_stage.most_common()},
-        "stages_share": {k: round(v / total, 3) for k, v in per_stage.most_common()} if total else {},
-        "top_ops_s": {k: round(v, 4) for k, v in per_op.most_common(15)},
-        "unmapped_s": round(unmapped, 3),
-        "trace": files[-1],
-    }
-
-
 def matmul_flops_per_s(n: int, repeats: int) -> dict:
     """fp32 ``(n, n) @ (n, n)`` jitted; 2 n^3 FLOPs per run; median of ``repeats``."""
     import jax
@@ -222,8 +135,6 @@ def main(argv=None) -> int:
     from ematch_jax.checkpoint import build_model, count_params
     from ematch_jax.inference import Predictor
 
-    if args.profile:
-        _install_scopes()  # before anything is traced
     t0 = time.perf_counter()
     if args.checkpoint:
         predictor = Predictor.from_checkpoint(args.checkpoint)
@@ -275,7 +186,7 @@ def main(argv=None) -> int:
             entry["flops_over_peak_s"] = flops / peak["flops_per_s"]
             entry["time_over_flops_over_peak"] = med / (flops / peak["flops_per_s"])
         if args.profile:
-            entry["profile"] = profile_once(compiled, (params, jv0, jv1), os.path.join(args.profile, task))
+            entry["profile"] = _bench.profile_once(compiled, (params, jv0, jv1), os.path.join(args.profile, task))
         results[task] = entry
 
     out = {

@@ -23,6 +23,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+import _bench  # noqa: E402  (this folder)
+
 RELEASE_SECONDS = {"flow": 17.8, "disparity": 24.3}
 
 
@@ -65,7 +67,8 @@ def _memory(compiled) -> dict | None:
     return out
 
 
-def bench_task(task: str, preset: str, height: int, width: int, batch: int, repeats: int, overrides: dict) -> dict:
+def bench_task(task: str, preset: str, height: int, width: int, batch: int, repeats: int, overrides: dict,
+               profile_dir: str | None = None) -> dict:
     import jax
     import numpy as np
 
@@ -103,6 +106,15 @@ def bench_task(task: str, preset: str, height: int, width: int, batch: int, repe
         times.append(time.perf_counter() - t)
     median = statistics.median(times[1:]) if repeats > 0 else times[0]
     flops = _cost(compiled)
+    profile = None
+    if profile_dir:
+        holder = {"state": state}
+
+        def one_step():  # the state is donated: keep the new one
+            holder["state"], metrics = compiled(holder["state"], b, None)
+            return metrics
+
+        profile = _bench.profile_once(one_step, (), f"{profile_dir}/{task}", hlo_text=compiled.as_text())
     return {
         "task": task,
         "parameters": int(sum(x.size for x in jax.tree.leaves(params))),
@@ -113,6 +125,7 @@ def bench_task(task: str, preset: str, height: int, width: int, batch: int, repe
         "achieved_flops_per_s": (flops / median) if flops else None,
         "memory_analysis": _memory(compiled),
         "loss": float(m[f"{task}/loss"]),
+        "profile": profile,
         "release_step_s": RELEASE_SECONDS[task] if preset == "paper" and (height, width, batch) == (288, 384, 1) else None,
     }
 
@@ -127,6 +140,8 @@ def main(argv=None) -> int:
     ap.add_argument("--tasks", default="flow,disparity")
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE",
                     help="model config override, e.g. remat=true, dtype=bfloat16")
+    ap.add_argument("--profile", metavar="DIR",
+                    help="also run one step under jax.profiler.trace into DIR and report op time per model stage")
     ap.add_argument("--quick", action="store_true", help="smoke test: tiny model, 64x64, 1 repeat")
     args = ap.parse_args(argv)
     if args.quick:
@@ -152,7 +167,7 @@ def main(argv=None) -> int:
         "tasks": {},
     }
     for task in args.tasks.split(","):
-        r = bench_task(task, args.preset, args.height, args.width, args.batch, args.repeats, overrides)
+        r = bench_task(task, args.preset, args.height, args.width, args.batch, args.repeats, overrides, args.profile)
         if r["flops"]:
             r["flops_over_peak_s"] = r["flops"] / peak
             r["step_over_flops_bound"] = r["step_s_median"] / r["flops_over_peak_s"]

@@ -47,6 +47,9 @@ class EMatchConfig:
       ``use_refinement`` (False: matching only).
     - ``dtype``: compute dtype (params stay float32; ``float64`` needs ``jax.enable_x64``);
       ``remat``: rematerialise the TRN steps and the attention blocks in the backward pass;
+      ``scan_unroll``: unroll the TRN's scan over the groups (the same numbers; XLA:CPU compiles
+      convolutions inside a loop body without its fast kernels, 10x slower in training; False keeps
+      one loop body: faster compilation, smaller programs);
       ``precision``: ``None`` (the backend's default, TF32 on recent NVIDIA GPUs) or
       ``'highest'`` / ``'high'`` / ``'default'`` for every conv and matmul of the forward (use
       ``'highest'`` to reproduce the release's float32 numbers on a GPU).
@@ -83,6 +86,7 @@ class EMatchConfig:
     use_refinement: bool = True
     dtype: str = "float32"
     remat: bool = False
+    scan_unroll: bool = True
     precision: str | None = None
 
     def __post_init__(self):

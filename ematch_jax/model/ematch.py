@@ -17,6 +17,11 @@ from ematch_jax.model.config import EMatchConfig
 from ematch_jax.model.refinement import ContextProjection, UpdateBlock, Upsampler
 from ematch_jax.model.trn import FPN, TRNBackbone, trn_encode
 
+#: Stage names of the forward pass: every compiled op carries one in its ``op_name`` (profiles).
+STAGES = ("trn", "warp", "position", "attention", "match", "upsampler_mask", "upsample", "refine_proj",
+          "corr_lookup", "refine_update")
+_scope = jax.named_scope
+
 _DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16, "float16": jnp.float16, "float64": jnp.float64}
 
 
@@ -87,8 +92,9 @@ class EMatch(nnx.Module):
         is_disp = task == "disparity"
         b = v0.shape[0]
         x = jnp.concatenate([v0, v1], axis=0).astype(dt)
-        feats = trn_encode(self.backbone, self.fpn, x, groups=cfg.groups if cfg.use_trn else 1,
-                           remat=cfg.remat)
+        with _scope("trn"):
+            feats = trn_encode(self.backbone, self.fpn, x, groups=cfg.groups if cfg.use_trn else 1,
+                               remat=cfg.remat, unroll=cfg.scan_unroll)
 
         def as_vector(d):
             """Displacement (B, H, W, 2) of a flow or of a (positive, leftward) disparity."""
@@ -104,17 +110,21 @@ class EMatch(nnx.Module):
             f0, f1 = feats[scale][:b], feats[scale][b:]
             base = None
             if flow is not None:
-                base = jax.lax.stop_gradient(upsample_displacement(flow, 2))
-                f1 = warp(f1, as_vector(base).astype(f1.dtype))
+                with _scope("warp"):
+                    base = jax.lax.stop_gradient(upsample_displacement(flow, 2))
+                    f1 = warp(f1, as_vector(base).astype(f1.dtype))
             if cfg.use_sca:
                 if cfg.use_position:
-                    f0, f1 = add_position(f0, splits), add_position(f1, splits)
-                f0, f1 = self.transformer(f0, f1, splits=splits, remat=cfg.remat)
+                    with _scope("position"):
+                        f0, f1 = add_position(f0, splits), add_position(f1, splits)
+                with _scope("attention"):
+                    f0, f1 = self.transformer(f0, f1, splits=splits, remat=cfg.remat)
             f0a, f1a = f0.astype(acc), f1.astype(acc)
 
             # matching
             matcher = get_matcher(cfg.matcher_names(task)[scale])
-            flow = matcher(f0a, f1a, radius=cfg.match_radius[scale])
+            with _scope("match"):
+                flow = matcher(f0a, f1a, radius=cfg.match_radius[scale])
             if base is not None:
                 flow = base + flow
             if is_disp:
@@ -122,11 +132,13 @@ class EMatch(nnx.Module):
 
             mask = None
             if last_scale:
-                mask = self.upsampler(jnp.concatenate([as_vector(flow).astype(dt), f0], axis=-1)).astype(acc)
+                with _scope("upsampler_mask"):
+                    mask = self.upsampler(jnp.concatenate([as_vector(flow).astype(dt), f0], axis=-1)).astype(acc)
             final_match = last_scale and not cfg.use_refinement
             if train or final_match:
-                preds.append(convex_upsample(flow, mask, factor) if last_scale
-                             else upsample_displacement(flow, factor))
+                with _scope("upsample"):
+                    preds.append(convex_upsample(flow, mask, factor) if last_scale
+                                 else upsample_displacement(flow, factor))
             if not cfg.use_refinement:
                 continue
 
@@ -136,7 +148,8 @@ class EMatch(nnx.Module):
             # lookup displacement: the release keeps it un-detached (compat: the full flow; corrected:
             # only what the target was not already warped by)
             offset = flow if (base is None or cfg.compat == "official") else flow - base
-            net, inp = getattr(self, f"refine_proj_{task}")(f0)
+            with _scope("refine_proj"):
+                net, inp = getattr(self, f"refine_proj_{task}")(f0)
             block = getattr(self, f"refine_{task}")
             for it in range(cfg.num_refine):
                 flow = jax.lax.stop_gradient(flow)
@@ -144,8 +157,10 @@ class EMatch(nnx.Module):
                     look = jnp.concatenate([offset, offset], axis=-1)
                 else:
                     look = as_vector(offset)
-                corr = local_correlation_lookup(f0a, f1a, coords0 + look, radius=cfg.corr_radius)
-                net, delta = block(net, inp, corr.astype(dt), flow.astype(dt))
+                with _scope("corr_lookup"):
+                    corr = local_correlation_lookup(f0a, f1a, coords0 + look, radius=cfg.corr_radius)
+                with _scope("refine_update"):
+                    net, delta = block(net, inp, corr.astype(dt), flow.astype(dt))
                 delta = delta.astype(acc)
                 new = flow + delta
                 if is_disp:
@@ -156,10 +171,11 @@ class EMatch(nnx.Module):
                     offset = offset + delta
                 flow = new
                 final = last_scale and it == cfg.num_refine - 1
-                if final:
-                    preds.append(convex_upsample(flow, mask, factor))
-                elif train:
-                    preds.append(upsample_displacement(flow, factor))
+                with _scope("upsample"):
+                    if final:
+                        preds.append(convex_upsample(flow, mask, factor))
+                    elif train:
+                        preds.append(upsample_displacement(flow, factor))
 
         out = jnp.stack(preds, axis=0) if train else preds[-1]
         return out[..., 0] if is_disp else out

@@ -105,14 +105,14 @@ class FPN(nnx.Module):
 
 
 def trn_encode(backbone: TRNBackbone, fpn: FPN | None, x: jax.Array, *, groups: int,
-               remat: bool = False) -> list:
+               remat: bool = False, unroll: bool = False) -> list:
     """Run the TRN over the temporal groups of ``x``.
 
     ``x (B, H, W, bins)`` -> ``[feat8 (B, H/8, W/8, C), feat4 (B, H/4, W/4, C)]`` (coarse first;
     only ``feat8`` with one scale). Groups are consecutive channel blocks, oldest first.
     Recurrent: first group with ``h = c``, then scan (FPN, step) over the rest. Non-recurrent
     (``fpn is None`` / no ConvGRU): every group runs independently and the hidden states are
-    summed over groups.
+    summed over groups. ``unroll``: unroll the scan (``lax.scan(unroll=True)``, same numbers).
     """
     b, h, w, bins = x.shape
     g = bins // groups
@@ -126,7 +126,7 @@ def trn_encode(backbone: TRNBackbone, fpn: FPN | None, x: jax.Array, *, groups: 
                 return bb.step(xg, fp(carry)), None
 
             step = call_pure((backbone, fpn), body, remat=remat)
-            hidden, _ = jax.lax.scan(step, hidden, xs[1:])
+            hidden, _ = jax.lax.scan(step, hidden, xs[1:], unroll=bool(unroll))
     else:
         def body(bb, carry, xg):
             out = bb.step(xg, None)
@@ -136,5 +136,5 @@ def trn_encode(backbone: TRNBackbone, fpn: FPN | None, x: jax.Array, *, groups: 
         first = backbone.step(xs[0], None)
         hidden = first
         if groups > 1:
-            hidden, _ = jax.lax.scan(step, first, xs[1:])
+            hidden, _ = jax.lax.scan(step, first, xs[1:], unroll=bool(unroll))
     return backbone.project(hidden)
