@@ -21,15 +21,19 @@ def _axis_table(n: int, num_pos_feats: int, temperature: float, dtype) -> np.nda
     """``(n, F)`` NumPy table of one axis, computed at trace time (shapes are static).
 
     The arguments ``(i + 1) / (n + 1e-6) * 2 pi / dim_t`` are formed with IEEE operations in
-    ``dtype`` in the release's order (float32 arithmetic matches PyTorch's bit for bit); the sines
-    and cosines are then evaluated in float64 and rounded once to ``dtype``, i.e. correctly rounded.
+    ``dtype`` in the release's order (float32 arithmetic matches PyTorch's bit for bit), ``dim_t``
+    and the sines and cosines are evaluated in float64 and rounded once to ``dtype``, i.e. correctly
+    rounded, as PyTorch's float32 ``pow``, ``sin`` and ``cos`` give them here.
     (XLA's float32 ``sin`` differs from that in about a quarter of the entries, which the random-
     weight parity fixture amplifies to 1e-5 px.)
     """
     t = np.dtype(dtype).type
     embed = np.arange(1, n + 1, dtype=dtype) / (t(n) + t(1e-6)) * t(2 * math.pi)
     i = np.arange(num_pos_feats, dtype=dtype)
-    dim_t = (t(temperature) ** (t(2) * np.floor(i / t(2)) / t(num_pos_feats))).astype(dtype)
+    # ``temperature ** e``: PyTorch's pow is correctly rounded here; NumPy's float32 ``**`` is not
+    # (8 of 64 frequencies differ by an ulp), so take it in float64 and round once.
+    e = (t(2) * np.floor(i / t(2)) / t(num_pos_feats)).astype(dtype)
+    dim_t = (np.float64(temperature) ** e.astype(np.float64)).astype(dtype)
     pos = (embed[:, None] / dim_t).astype(dtype).astype(np.float64)
     # stack((sin(even), cos(odd)), -1).flatten(): sin0, cos1, sin2, cos3, ...
     table = np.stack([np.sin(pos[:, 0::2]), np.cos(pos[:, 1::2])], axis=-1).reshape(n, num_pos_feats)

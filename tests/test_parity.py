@@ -7,12 +7,14 @@ predictions, and its last one against the release's inference output (eval == la
 prediction is asserted on the tiny model in ``test_model.py``).
 
 Tolerances. float32: 1e-2 px (the release's own float32 run differs from its float64 run by up to
-3e-3 px). float64: 3e-5 px, not the 1e-5 first asked for. The release pins its position encoding to float32 even
-in float64 (``cumsum(dtype=float32)``), whose last bits depend on libm, and this random-weight network
-amplifies half-ulp float32 changes a lot: perturbing the float32 inputs by half an ulp moves our float64
-outputs by 3e-6 px at scale 0 and 2.4e-5 px at scale 1. Measured (CPU, 2026-12-14): flow 2.1e-6 px
-(scale 0) / 1.28e-5 px (scale 1), disparity 2.8e-6 / 1.28e-5; fed the release's own scale-0 result, our
-scale 1 agrees to 8e-7 px, so the scale-1 excess is scale-0 rounding noise amplified, not a mismatch.
+3e-3 px). float64: 3e-5 px, not the 1e-5 first asked for. The release pins its position encoding to
+float32 even in float64 (``cumsum(dtype=float32)``), and this random-weight network amplifies one-ulp
+changes of those float32 tables a lot. Measured (CPU, 2026-12-15, with PyTorch 2.13 at hand outside
+the test suite): our tables now match PyTorch's ``temperature ** e`` bit for bit, but PyTorch's float32
+``sin``/``cos`` differ from correctly rounded values in about 4% of the entries; our float64 error is
+flow 1.4e-6 px (scale 0) / 1.7e-5 px (scale 1), disparity 3.3e-6 / 1.1e-5. Fed PyTorch's own tables
+(generated with torch, not shipped), the same code reaches 1.0e-6 px (flow) and 7.4e-7 px
+(disparity) at every prediction, so the excess is the tables' last bits, not a mismatch of the network.
 """
 from __future__ import annotations
 
