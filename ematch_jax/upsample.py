@@ -117,8 +117,11 @@ def convex_upsample(flow: jax.Array, mask: jax.Array, factor: int) -> jax.Array:
                          f"{flow.shape} and factor {f}, got {mask.shape}")
     weights = jax.nn.softmax(mask.astype(flow.dtype).reshape(b, h, w, 9, f, f), axis=3)
     padded = jnp.pad(flow * jnp.asarray(f, flow.dtype), ((0, 0), (1, 1), (1, 1), (0, 0)))
-    neigh = jnp.stack([padded[:, ky:ky + h, kx:kx + w, :] for ky in range(3) for kx in range(3)],
-                      axis=3)                                        # (B, h, w, 9, D)
-    # Elementwise product and sum (no dot, hence no reduced-precision matmul on GPUs).
-    up = jnp.sum(weights[..., None] * neigh[:, :, :, :, None, None, :], axis=3)  # (B, h, w, f, f, D)
+    # Elementwise products accumulated over the 9 neighbours in order (no dot, hence no
+    # reduced-precision matmul on GPUs; an explicit sum, which XLA:CPU fuses, unlike a reduce).
+    up = None
+    for k in range(9):
+        ky, kx = divmod(k, 3)
+        term = weights[:, :, :, k, :, :, None] * padded[:, ky:ky + h, kx:kx + w, None, None, :]
+        up = term if up is None else up + term                       # (B, h, w, f, f, D)
     return up.transpose(0, 1, 3, 2, 4, 5).reshape(b, h * f, w * f, d)

@@ -86,6 +86,15 @@ def attend(q, k, v, *, splits: int, shift: bool):
     return window_attention(q, k, v, splits=splits, shift=shift)
 
 
+def gelu_erf(x: jax.Array) -> jax.Array:
+    """Exact GELU as PyTorch computes it, ``x / 2 * (1 + erf(x / sqrt(2)))`` (any shape).
+
+    Equal to ``jax.nn.gelu(x, approximate=False)`` (which uses ``erfc``) to an ulp, and cheaper on
+    XLA:CPU, notably in the backward pass.
+    """
+    return x * jnp.asarray(0.5, x.dtype) * (1 + jax.lax.erf(x * jnp.asarray(1 / math.sqrt(2), x.dtype)))
+
+
 class MLP(nnx.Module):
     """``fc2(gelu(fc1(x)))``, no biases, exact erf GELU: ``(..., 2C)`` -> ``(..., C)``."""
 
@@ -95,7 +104,7 @@ class MLP(nnx.Module):
         self.fc2 = nnx.Linear(hidden, out_dim, **kw)
 
     def __call__(self, x):
-        return self.fc2(jax.nn.gelu(self.fc1(x), approximate=False))
+        return self.fc2(gelu_erf(self.fc1(x)))
 
 
 class TransformerLayer(nnx.Module):
