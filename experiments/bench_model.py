@@ -209,7 +209,8 @@ def main(argv=None) -> int:
             "machine": platform.machine(),
         },
         "targets": {"issue": "time_over_flops_over_peak <= 1.4 (about 7 s at 480x640 on 2 cores)",
-                    "release_cpu_s": {"flow": 43.6, "disparity": 20.4}},
+                    "release_cpu_s_issue": {"flow": 43.6, "disparity": 20.4},
+                    "note": "release figures from another machine of this type; measure it here with bench_release.py"},
     }
     text = json.dumps(out, indent=2)
     print(text)

@@ -10,6 +10,8 @@ compilation (full optimiser update included: forward, backward, clipping, AdamW)
 The machine's fp32 matmul FLOP/s is measured in the same run (a jitted 2048^2 matmul, median), so
 ``flops / peak`` is the step time this machine would need at its matmul speed.
 Targets (issue 4): at most half of the release's 17.8 s (flow) / 24.3 s (disparity) per step on the 2-core CPU.
+Those release figures come from another machine of this type; this machine's speed varies a lot from hour
+to hour, so measure the release in the same session (``bench_release.py --mode train``) and compare that.
 """
 from __future__ import annotations
 
@@ -126,7 +128,7 @@ def bench_task(task: str, preset: str, height: int, width: int, batch: int, repe
         "memory_analysis": _memory(compiled),
         "loss": float(m[f"{task}/loss"]),
         "profile": profile,
-        "release_step_s": RELEASE_SECONDS[task] if preset == "paper" and (height, width, batch) == (288, 384, 1) else None,
+        "release_step_s_issue": RELEASE_SECONDS[task] if preset == "paper" and (height, width, batch) == (288, 384, 1) else None,
     }
 
 
@@ -171,9 +173,9 @@ def main(argv=None) -> int:
         if r["flops"]:
             r["flops_over_peak_s"] = r["flops"] / peak
             r["step_over_flops_bound"] = r["step_s_median"] / r["flops_over_peak_s"]
-        if r["release_step_s"]:
-            r["speedup_vs_release"] = r["release_step_s"] / r["step_s_median"]
-            r["target_met"] = r["step_s_median"] <= 0.5 * r["release_step_s"]
+        if r["release_step_s_issue"]:  # the issue's figures, measured on another machine of this type
+            r["speedup_vs_release_issue"] = r["release_step_s_issue"] / r["step_s_median"]
+            r["target_met_vs_issue_figures"] = r["step_s_median"] <= 0.5 * r["release_step_s_issue"]
         out["tasks"][task] = r
     out["peak_rss_bytes"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
     print(json.dumps(out, indent=2))
