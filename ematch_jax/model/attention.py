@@ -95,6 +95,34 @@ def gelu_erf(x: jax.Array) -> jax.Array:
     return x * jnp.asarray(0.5, x.dtype) * (1 + jax.lax.erf(x * jnp.asarray(1 / math.sqrt(2), x.dtype)))
 
 
+class LayerNorm(nnx.Module):
+    """``nn.LayerNorm(dim)`` over the last axis (parameters ``scale``, ``bias`` as ``nnx.LayerNorm``):
+    ``(x - mean) / sqrt(var + eps) * scale + bias``, biased variance, statistics in at least float32.
+
+    The mean and variance are matrix products with a ``1/dim`` vector rather than reductions: the
+    same numbers, and XLA:CPU runs its fused reduce-and-normalise far slower than a dot.
+    """
+
+    def __init__(self, dim: int, *, epsilon: float = 1e-5, dtype=jnp.float32, param_dtype=jnp.float32,
+                 rngs: nnx.Rngs | None = None):
+        del rngs  # deterministic initialisation (ones, zeros)
+        self.epsilon = epsilon
+        self.dtype = dtype
+        self.scale = nnx.Param(jnp.ones((dim,), param_dtype))
+        self.bias = nnx.Param(jnp.zeros((dim,), param_dtype))
+
+    def __call__(self, x: jax.Array) -> jax.Array:
+        work = jnp.promote_types(x.dtype, jnp.float32)
+        xf = x.astype(work)
+        avg = jnp.full((x.shape[-1], 1), 1.0 / x.shape[-1], work)
+        mean = xf @ avg                                                   # (..., 1)
+        centred = xf - mean
+        var = jnp.square(centred) @ avg
+        y = centred * jax.lax.rsqrt(var + jnp.asarray(self.epsilon, work))
+        y = y * self.scale[...].astype(work) + self.bias[...].astype(work)
+        return y.astype(jnp.promote_types(self.dtype, x.dtype) if self.dtype is None else self.dtype)
+
+
 class MLP(nnx.Module):
     """``fc2(gelu(fc1(x)))``, no biases, exact erf GELU: ``(..., 2C)`` -> ``(..., C)``."""
 
@@ -118,11 +146,11 @@ class TransformerLayer(nnx.Module):
         self.v_proj = nnx.Linear(dim, dim, **kw)
         self.merge = nnx.Linear(dim, dim, **kw)
         ln = dict(epsilon=1e-5, dtype=dtype, param_dtype=jnp.float32, rngs=rngs)
-        self.norm1 = nnx.LayerNorm(dim, **ln)
+        self.norm1 = LayerNorm(dim, **ln)
         self.ffn = ffn
         if ffn:
             self.mlp = MLP(2 * dim, 2 * dim * ffn_expansion, dim, dtype=dtype, rngs=rngs)
-            self.norm2 = nnx.LayerNorm(dim, **ln)
+            self.norm2 = LayerNorm(dim, **ln)
 
     def __call__(self, source, target, *, splits: int = 1, shift: bool = False):
         m = attend(self.q_proj(source), self.k_proj(target), self.v_proj(target), splits=splits, shift=shift)
