@@ -191,7 +191,7 @@ def _is_concrete_numpy(a) -> bool:
 
 
 def voxel_grid(x, y, t, p, *, bins: int, height: int, width: int, valid=None,
-               standardize: bool = True, method: str = "packed"):
+               standardize: bool = True, method: str = "packed", backend: str = "auto"):
     """Voxel grid of one window of events (definition in the module docstring).
 
     Args:
@@ -204,7 +204,13 @@ def voxel_grid(x, y, t, p, *, bins: int, height: int, width: int, valid=None,
       bins, height, width: static grid size.
       valid: optional ``(N,)`` bool mask (padding from :func:`pad_events`).
       standardize: apply the release's standardisation (default True).
-      method: ``"packed"`` (default, fastest on CPU) or ``"corners"`` (8 scalar scatters).
+      method: XLA formulation, ``"packed"`` (default, 4 complex scatters per event) or
+        ``"corners"`` (8 scalar scatters).
+      backend: ``"auto"`` (default): the numba kernel (:mod:`ematch_jax._voxel_numba`) when the
+        program runs on a CPU and numba imports, the XLA formulation elsewhere (GPU, TPU);
+        ``"xla"``: always XLA; ``"numba"``: always the kernel (CPU only). The two agree to float
+        rounding; gradients are the XLA formulation's either way. NumPy float64 coordinates or
+        fractional float64 timestamps take the exact host path above, whose scatter is XLA's.
 
     Returns:
       ``(height, width, bins)`` float32 (float64 for float64 inputs under x64). Jit-able and
@@ -248,7 +254,7 @@ def voxel_grid(x, y, t, p, *, bins: int, height: int, width: int, valid=None,
                       None if tw is None else tuple(jnp.asarray(a) for a in tw),
                       None if xy is None else tuple(jnp.asarray(a) for a in xy),
                       bins=int(bins), height=int(height), width=int(width),
-                      standardize=bool(standardize), method=str(method))
+                      standardize=bool(standardize), method=str(method), backend=str(backend))
 
 
 def _time_weights_numpy(x, y, t, valid, *, bins, height, width):
@@ -276,11 +282,75 @@ def _time_weights_numpy(x, y, t, valid, *, bins, height, width):
     return t0, w_lo, w_hi
 
 
-def _voxel_impl(x, y, t, p, valid, tw, xy, *, bins, height, width, standardize, method):
+BACKENDS = ("auto", "xla", "numba")
+
+
+def _voxel_impl(x, y, t, p, valid, tw, xy, *, bins, height, width, standardize, method, backend):
     import jax.numpy as jnp
 
     if method not in ("packed", "corners"):
         raise ValueError(f"method must be 'packed' or 'corners', got {method!r}")
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+    kw = dict(bins=bins, height=height, width=width, standardize=standardize, method=method)
+    if backend == "xla" or tw is not None or xy is not None or x.shape[0] == 0:
+        return _voxel_xla(x, y, t, p, valid, tw, xy, **kw)
+    from ematch_jax import _voxel_numba
+
+    if not _voxel_numba.available():
+        if backend == "numba":
+            raise RuntimeError("voxel_grid(backend='numba'): numba is not installed (pip install numba)")
+        return _voxel_xla(x, y, t, p, valid, tw, xy, **kw)
+    dtype = jnp.result_type(x.dtype, y.dtype, p.dtype, jnp.float32)
+    if not jnp.issubdtype(dtype, jnp.floating) or dtype not in (jnp.float32, jnp.float64):
+        dtype = jnp.float32
+    x, y, p = (a.astype(dtype) for a in (x, y, p))
+    if jnp.issubdtype(t.dtype, jnp.integer):
+        t = t.astype(jnp.int64 if t.dtype.itemsize == 8 else jnp.int32)
+    elif t.dtype not in (jnp.float32, jnp.float64):
+        t = t.astype(dtype)
+    valid = jnp.ones(x.shape, bool) if valid is None else valid.astype(bool)
+    fn = _numba_voxels(**kw)
+    if backend == "numba":
+        return fn(x, y, t, p, valid)
+    from jax import lax
+
+    return lax.platform_dependent(x, y, t, p, valid, cpu=fn,
+                                  default=lambda *a: _voxel_xla(*a, None, None, **kw))
+
+
+_NUMBA_FNS: dict = {}
+
+
+def _numba_voxels(*, bins, height, width, standardize, method):
+    """``f(x, y, t, p, valid)`` through the numba kernel, with the XLA formulation's derivatives
+    (``custom_jvp``: forward and reverse mode; the kernel itself is not differentiable)."""
+    key = (bins, height, width, standardize, method)
+    if key not in _NUMBA_FNS:
+        import jax
+
+        from ematch_jax._voxel_numba import voxel_ffi
+
+        kw = dict(bins=bins, height=height, width=width, standardize=standardize)
+
+        @jax.custom_jvp
+        def f(x, y, t, p, valid):
+            return voxel_ffi(x, y, t, p, valid, **kw)
+
+        @f.defjvp
+        def f_jvp(primals, tangents):
+            x, y, t, p, valid = primals
+            xla = lambda x, y, t, p: _voxel_xla(x, y, t, p, valid, None, None, method=method, **kw)  # noqa: E731
+            _, dout = jax.jvp(xla, (x, y, t, p), tuple(tangents[:4]))
+            return f(*primals), dout
+
+        _NUMBA_FNS[key] = f
+    return _NUMBA_FNS[key]
+
+
+def _voxel_xla(x, y, t, p, valid, tw, xy, *, bins, height, width, standardize, method):
+    import jax.numpy as jnp
+
     dtype = jnp.result_type(x.dtype, y.dtype, p.dtype, jnp.float32)
     if not jnp.issubdtype(dtype, jnp.floating):
         dtype = jnp.float32
@@ -428,7 +498,7 @@ def _standardize(grid):
 def _make_jit():
     import jax
 
-    return jax.jit(_voxel_impl, static_argnames=("bins", "height", "width", "standardize", "method"))
+    return jax.jit(_voxel_impl, static_argnames=("bins", "height", "width", "standardize", "method", "backend"))
 
 
 class _LazyJit:

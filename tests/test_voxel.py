@@ -122,8 +122,71 @@ def test_degenerate_windows_are_finite():
     np.testing.assert_allclose(v, voxel_grid_numpy(x, y, t.astype(np.float64), p, **kw), atol=2e-5)
 
 
-def test_gradients():
+BACKENDS = ["xla", "numba"]
+
+
+def _have_numba():
+    from ematch_jax import _voxel_numba
+
+    if not _voxel_numba.available():
+        pytest.skip("numba is not installed")
+
+
+@pytest.mark.parametrize("standardize", [True, False])
+def test_numba_backend_matches_xla(standardize):
+    """The CPU kernel against the XLA formulation: padded windows with a valid mask, edges, events
+    outside the frame or non-finite, unsorted events, float times under jit, vmap, determinism."""
+    _have_numba()
+    kw = dict(bins=B, height=H, width=W, standardize=standardize)
+    x, y, t, p = _events(2500, seed=7)
+    x[:8] = [0.0, W - 1e-3, W - 1.0, 3.5, -0.5, W + 1.0, np.nan, np.inf]  # right edge, outside, non-finite
+    y[:8] = [0.0, H - 1e-3, H - 1.0, H - 1.0, 2.0, 3.0, 1.0, 1.0]
+    pe = pad_events({"x": x, "y": y, "t": t, "p": p}, capacity=4096)
+    f = jax.jit(lambda x, y, t, p, m, backend: voxel_grid(x, y, t, p, valid=m, backend=backend, **kw),
+                static_argnames="backend")
+    args = [jnp.asarray(pe[k]) for k in ("x", "y", "t", "p", "valid")]
+    a, b = (np.asarray(f(*args, backend=be)) for be in BACKENDS)
+    np.testing.assert_allclose(b, a, atol=2e-6, rtol=0)
+    np.testing.assert_array_equal(b != 0, a != 0)
+    np.testing.assert_array_equal(np.asarray(f(*args, backend="numba")), b)  # deterministic
+    np.testing.assert_allclose(b, voxel_grid_numpy(x, y, t, p, **kw), atol=2e-5, rtol=0)
+    # unsorted events, float32 times (traced), -1/+1 polarity, an all-invalid window
+    perm = np.random.default_rng(8).permutation(2500)
+    tf = ((t - t[0]) / 7.0).astype(np.float32)[perm]
+    g = jax.jit(lambda x, y, t, p, backend: voxel_grid(x, y, t, p, backend=backend, **kw), static_argnames="backend")
+    a, b = (np.asarray(g(x[perm], y[perm], tf, 2.0 * p[perm] - 1, backend=be)) for be in BACKENDS)
+    np.testing.assert_allclose(b, a, atol=2e-6, rtol=0)
+    none = np.asarray(f(*args[:4], jnp.zeros(4096, bool), backend="numba"))
+    assert none.shape == (H, W, B) and np.all(none == 0)
+    # a batch of windows (vmap), and the auto backend on this CPU is the kernel
+    stack = [jnp.stack([a_, a_]) for a_ in args]
+    vb = np.asarray(jax.jit(jax.vmap(lambda *a_: voxel_grid(*a_[:4], valid=a_[4], backend="numba", **kw)))(*stack))
+    np.testing.assert_array_equal(vb[1], np.asarray(f(*args, backend="numba")))
+    np.testing.assert_array_equal(np.asarray(voxel_grid(*args[:4], valid=args[4], **kw)), vb[0])
+    with pytest.raises(ValueError, match="backend"):
+        voxel_grid(x, y, t, p, backend="gpu", **kw)
+
+
+def test_numba_degenerate_windows():
+    """One timestamp, one event, integer-position events, a single bin: both backends, finite."""
+    _have_numba()
+    kw = dict(height=H, width=W)
+    x, y, _, p = _events(40, seed=9)
+    cases = [(x, y, np.full(40, 5, np.int32), p, B), (np.array([3.0]), np.array([4.0]), np.array([7]), np.array([1]), B),
+             (np.floor(x), np.floor(y), np.arange(40, dtype=np.int32), p, B), (x, y, np.arange(40, dtype=np.int32), p, 1)]
+    for xs, ys, ts, ps, bins in cases:
+        a, b = (np.asarray(voxel_grid(xs, ys, ts, ps, bins=bins, backend=be, **kw)) for be in BACKENDS)
+        assert np.all(np.isfinite(b))
+        np.testing.assert_allclose(b, a, atol=2e-6, rtol=0)
+        np.testing.assert_array_equal(b != 0, a != 0)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_gradients(backend):
     from jax.test_util import check_grads
+
+    if backend == "numba":
+        _have_numba()
 
     rng = np.random.default_rng(4)
     n = 40
@@ -135,12 +198,14 @@ def test_gradients():
         p = jnp.asarray(rng.choice([-1.0, 1.0], n) * rng.uniform(0.5, 1.5, n))
         for method, standardize in (("packed", True), ("corners", False)):
                 def f(x, y, p):
-                    return voxel_grid(x, y, t, p, bins=B, height=H, width=W, method=method, standardize=standardize)
+                    return voxel_grid(x, y, t, p, bins=B, height=H, width=W, method=method, standardize=standardize,
+                                      backend=backend)
 
                 assert f(x, y, p).dtype == jnp.float64
                 check_grads(f, (x, y, p), order=1, modes=("fwd", "rev"), eps=1e-4, atol=1e-6, rtol=1e-6)
         # gradients are not all zero: moving an event moves its mass
-        g = jax.grad(lambda x: jnp.sum(voxel_grid(x, y, t, p, bins=B, height=H, width=W, standardize=False)[..., 0] ** 2))(x)
+        g = jax.grad(lambda x: jnp.sum(voxel_grid(x, y, t, p, bins=B, height=H, width=W, standardize=False,
+                                                  backend=backend)[..., 0] ** 2))(x)
         assert np.count_nonzero(np.asarray(g)) > 0
 
 
