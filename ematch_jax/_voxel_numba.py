@@ -81,18 +81,20 @@ if _nb is not None:
                              fastmath={"reassoc", "nsz"})
 
     @_intrinsic
-    def _add2(typingctx, arr, off, a, b):
-        """``arr[off] += a; arr[off + 1] += b`` as one unaligned 2-lane vector load / add / store."""
-        sig = _t.void(arr, off, arr.dtype, arr.dtype)
+    def _add2(typingctx, arr, off, w, a, b):
+        """``arr[off] += w * a; arr[off + 1] += w * b`` as one 2-lane vector multiply, load, add, store
+        (unaligned; the products are the scalar ones, lane by lane)."""
+        sig = _t.void(arr, off, arr.dtype, arr.dtype, arr.dtype)
 
         def codegen(context, builder, signature, args):
-            ary, o, va, vb = args
+            ary, o, vw, va, vb = args
             aryobj = context.make_array(signature.args[0])(context, builder, value=ary)
             vty = _ir.VectorType(context.get_value_type(signature.args[0].dtype), 2)
+            i0, i1 = _ir.Constant(_ir.IntType(32), 0), _ir.Constant(_ir.IntType(32), 1)
+            ab = builder.insert_element(builder.insert_element(_ir.Constant(vty, _ir.Undefined), va, i0), vb, i1)
+            ww = builder.insert_element(builder.insert_element(_ir.Constant(vty, _ir.Undefined), vw, i0), vw, i1)
             vptr = builder.bitcast(builder.gep(aryobj.data, [o]), vty.as_pointer())
-            u = builder.insert_element(_ir.Constant(vty, _ir.Undefined), va, _ir.Constant(_ir.IntType(32), 0))
-            u = builder.insert_element(u, vb, _ir.Constant(_ir.IntType(32), 1))
-            builder.store(builder.fadd(builder.load(vptr, align=1), u), vptr, align=1)
+            builder.store(builder.fadd(builder.load(vptr, align=1), builder.fmul(ww, ab)), vptr, align=1)
             return context.get_dummy_value()
 
         return sig, codegen
@@ -116,16 +118,19 @@ if _nb is not None:
     @_njit
     def _count_bands(x, y, valid, width, height, band_shift, i0, i1, hist):
         """``hist[k]`` += number of valid events in ``[i0, i1)`` whose lower row ``floor y`` is in band ``k``."""
-        for i in range(i0, i1):
-            yv = y[i]
-            if _ok(x[i], yv, valid[i], width, height):
+        xs = x[i0:i1]
+        ys = y[i0:i1]
+        vs = valid[i0:i1]
+        for i in range(xs.shape[0]):
+            yv = ys[i]
+            if _ok(xs[i], yv, vs[i], width, height):
                 hist[np.int64(yv) >> band_shift] += 1  # yv >= 0: truncation is floor
 
     def _time_int(t, i, t_first, t_last, span, bins, one):
         """Integer clock: exact floor and remainder of ``(bins - 1) (t - t_first) / span``."""
         num = (bins - 1) * (np.int64(t[i]) - np.int64(t_first))
         sp = np.int64(span)
-        q = np.int64(np.floor(np.float64(num) / np.float64(sp)))  # within 1 of the floor
+        q = np.int64(np.floor(np.float64(num) * (1.0 / np.float64(sp))))  # within 1 of the floor
         r = num - q * sp
         if sp > 0:
             if r < 0:
@@ -141,8 +146,9 @@ if _nb is not None:
             elif r <= sp:
                 q += 1
                 r -= sp
-        ty = one.dtype.type
-        return q, ty(r) / ty(sp)
+        # r / sp rounded to the output precision (for float32: a float64 quotient rounded once more,
+        # the correctly rounded float32 quotient but in cases of probability ~2**-29)
+        return q, one.dtype.type(np.float64(r) * (1.0 / np.float64(sp)))
 
     def _time_float(t, i, t_first, t_last, span, bins, one):
         """Float clock: ``t* = (bins - 1) (t - t_first) / span`` in t's precision, ends exact."""
@@ -172,18 +178,24 @@ if _nb is not None:
                        i_last):
         """One record per valid event of ``[i0, i1)`` at ``pos[band]`` (then incremented): the stable
         counting sort by band. A record is 8 lanes: ``code`` (the int view of ``rec``) lane 0 holds
-        ``y0 << 16 | x0``, lane 1 ``t0 + 1``; ``rec`` lanes 2-6 hold ``fx, fy, pol, w_lo, w_hi``."""
+        ``y0 << 16 | x0``, lane 1 the first bin ``tp`` of the pair of bins that receive the event;
+        ``rec`` lanes 2-6 hold ``fx, fy, pol`` and the weights of bins ``tp`` and ``tp + 1``."""
         one = rec[0, :1].copy()
         ty = rec.dtype.type
         t_first = t[i_first]
         t_last = t[i_last]
         span = t_last - t_first
         zero = ty(0)
-        for i in range(i0, i1):
-            xv = x[i]
-            yv = y[i]
-            if not _ok(xv, yv, valid[i], width, height):
+        xs = x[i0:i1]
+        ys = y[i0:i1]
+        vs = valid[i0:i1]
+        ps = p[i0:i1]
+        for k in range(xs.shape[0]):
+            xv = xs[k]
+            yv = ys[k]
+            if not _ok(xv, yv, vs[k], width, height):
                 continue
+            i = i0 + k
             xf = np.floor(xv)
             yf = np.floor(yv)
             if span == 0:
@@ -191,29 +203,38 @@ if _nb is not None:
                 ft = zero
             else:
                 t0, ft = _time(t, i, t_first, t_last, span, bins, one)
-            pv = p[i]
+            pv = ps[k]
             y0 = np.int64(yf)
             b = y0 >> band_shift
             j = pos[b]
             pos[b] = j + 1
+            w_lo = ty(1) - ft if (t0 >= 0 and t0 < bins) else zero  # bin t0
+            w_hi = ft if (t0 + 1 >= 0 and t0 + 1 < bins) else zero  # bin t0 + 1
+            # the pair of bins (tp, tp + 1) that receives them, inside [0, bins): at the ends one
+            # weight of the pair is an exact zero
+            if bins == 1:
+                tp, a, b = 0, w_lo, zero
+            elif t0 < 0:
+                tp, a, b = 0, w_hi, zero
+            elif t0 >= bins - 1:
+                tp, a, b = bins - 2, zero, w_lo
+            else:
+                tp, a, b = t0, w_lo, w_hi
             code[j, 0] = (y0 << _SHIFT) | np.int64(xf)
-            code[j, 1] = min(max(t0, -1), bins - 1) + 1
+            code[j, 1] = tp
             rec[j, 2] = xv - xf
             rec[j, 3] = yv - yf
             rec[j, 4] = -ty(1) if pv == 0 else pv
-            rec[j, 5] = ty(1) - ft if (t0 >= 0 and t0 < bins) else zero
-            rec[j, 6] = ft if (t0 + 1 >= 0 and t0 + 1 < bins) else zero
+            rec[j, 5] = a
+            rec[j, 6] = b
 
     @_njit
-    def _pair(out, o, tc, bins, a, b):
-        """Bin ``tc`` += a, bin ``tc + 1`` += b of the pixel at ``out[o:o + bins]`` (bins outside dropped)."""
-        if tc >= 0:
-            if tc + 1 < bins:
-                _add2(out, o + tc, a, b)
-            else:
-                out[o + tc] += a
+    def _corner(out, o, pair, w, a, b):
+        """Bins ``o``, ``o + 1`` += ``w a``, ``w b`` (only ``o`` when the grid has a single bin)."""
+        if pair:
+            _add2(out, o, w, a, b)
         else:
-            out[o] += b
+            out[o] += w * a
 
     @_njit
     def _band(out, spill, rec, code, j0, j1, width, bins, r0, r1):
@@ -225,48 +246,46 @@ if _nb is not None:
         spill[:] = 0
         ty = out.dtype.type
         mask = (1 << _SHIFT) - 1
-        for j in range(j0, j1):
-            c = code[j, 0]
+        pair = bins > 1
+        recs = rec[j0:j1]
+        codes = code[j0:j1]
+        for j in range(recs.shape[0]):
+            c = codes[j, 0]
             y0 = c >> _SHIFT
             x0 = c & mask
-            tc = code[j, 1] - 1
-            fx = rec[j, 2]
-            fy = rec[j, 3]
-            pol = rec[j, 4]
-            lo = rec[j, 5]
-            hi = rec[j, 6]
+            tp = codes[j, 1]
+            fx = recs[j, 2]
+            fy = recs[j, 3]
+            pol = recs[j, 4]
+            a = recs[j, 5]
+            b = recs[j, 6]
             gx = ty(1) - fx
             gy = ty(1) - fy
             right = x0 + 1 < width
-            o = y0 * rowlen + x0 * bins
-            w = pol * gx * gy
-            _pair(out, o, tc, bins, w * lo, w * hi)
+            o = y0 * rowlen + x0 * bins + tp
+            _corner(out, o, pair, pol * gx * gy, a, b)
             if right:
-                w = pol * fx * gy
-                _pair(out, o + bins, tc, bins, w * lo, w * hi)
+                _corner(out, o + bins, pair, pol * fx * gy, a, b)
             if y0 + 1 < r1:
                 o += rowlen
-                w = pol * gx * fy
-                _pair(out, o, tc, bins, w * lo, w * hi)
+                _corner(out, o, pair, pol * gx * fy, a, b)
                 if right:
-                    w = pol * fx * fy
-                    _pair(out, o + bins, tc, bins, w * lo, w * hi)
+                    _corner(out, o + bins, pair, pol * fx * fy, a, b)
             else:
-                o = x0 * bins
-                w = pol * gx * fy
-                _pair(spill, o, tc, bins, w * lo, w * hi)
+                o = x0 * bins + tp
+                _corner(spill, o, pair, pol * gx * fy, a, b)
                 if right:
-                    w = pol * fx * fy
-                    _pair(spill, o + bins, tc, bins, w * lo, w * hi)
+                    _corner(spill, o + bins, pair, pol * fx * fy, a, b)
 
     @_njit_reassoc
     def _moments(out, lo, hi, stats):
         """``stats[:] = (count, sum, sum of squares)`` of the non-zero entries of ``out[lo:hi]`` (float64)."""
+        seg = out[lo:hi]  # (indexing a slice from 0 lets LLVM vectorise this loop)
         n = 0.0
         s = 0.0
         s2 = 0.0
-        for i in range(lo, hi):
-            v = np.float64(out[i])
+        for i in range(seg.shape[0]):
+            v = np.float64(seg[i])
             n += 1.0 if v != 0 else 0.0
             s += v
             s2 += v * v
@@ -484,7 +503,7 @@ _A_NUM_THREADS = _word(_Api, "ThreadPool_NumThreads")
 _API_SIZE_THREADS = 8 * (_A_NUM_THREADS + 1)  # the API struct must be at least this large
 _STAGE_EXECUTE = 3
 _EXTENSION_METADATA = 1
-MAX_TASKS = 15  # pool tasks per call at most (the handler's thread works too)
+MAX_HELPERS = 15  # pool tasks per stage at most (the handler's thread works too); read at trace time
 
 # job block (int64 words, shared by the handler and the pool tasks)
 _J_REF, _J_STAGE, _J_NEXT, _J_DONE, _J_ITEMS = 0, 1, 2, 7, 12  # NEXT/DONE/ITEMS: one word per stage
@@ -731,7 +750,9 @@ if _nb is not None:
         height, width, bins = odims[0], odims[1], odims[2]
         b0 = _p_i64(args[0])
         n = _p_i64(b0[_B_DIMS])[0] if b0[_B_RANK] > 0 else 0
-        standardize = _p_i32(_p_i64(args[5])[_B_DATA])[0] != 0
+        params = _carray(_p_i32(_p_i64(args[5])[_B_DATA]), (2,))
+        standardize = params[0] != 0
+        max_helpers = params[1]
         fsize = fm.itemsize
         out = _carray(_p_like(ob[_B_DATA], fm), (height * width * bins,))
         valid = _carray(_p_u8(_p_i64(args[4])[_B_DATA]), (n,))
@@ -794,7 +815,7 @@ if _nb is not None:
             words[2] = frame[_F_CTX]
             words[3] = words.ctypes.data + 56
             if _call_c(api[_A_NUM_THREADS], words.ctypes.data) == 0:
-                tasks = min(max(words[7] - 1, 0), MAX_TASKS)
+                tasks = min(max(words[7] - 1, 0), max_helpers)
         job[_J_REF] = 1
         words[0] = 40  # XLA_FFI_ThreadPool_Schedule_Args: size, extension, ctx, task, data
         words[1] = 0
@@ -959,6 +980,6 @@ def voxel_ffi(x, y, t, p, valid, *, bins: int, height: int, width: int, standard
     if width >= 1 << _SHIFT or bins + 1 >= 1 << 31:
         raise ValueError(f"ematch_jax/_voxel_numba.py: width {width} >= {1 << _SHIFT} is not supported")
     name = _target(x.dtype, t.dtype)
-    params = jnp.asarray([int(bool(standardize)), 0], jnp.int32)
+    params = jnp.asarray([int(bool(standardize)), int(MAX_HELPERS)], jnp.int32)
     return jax.ffi.ffi_call(name, jax.ShapeDtypeStruct((height, width, bins), x.dtype),
                             vmap_method="sequential")(x, y, t, p, valid, params)

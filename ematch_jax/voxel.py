@@ -20,6 +20,12 @@ Definition (``datasets/DSEC/utils/EventToVoxel.py`` of the release, see ``shared
 Output layout is ``(H, W, bins)`` (NHWC without the batch), float32 (float64 for float64 inputs
 with x64 enabled).
 
+Backends. On a CPU, ``backend="auto"`` (default) runs a numba-compiled kernel that XLA calls
+through its FFI (:mod:`ematch_jax._voxel_numba`: events sorted by output band so that the
+read-modify-writes stay in cache, stages split over XLA's CPU thread pool, no large temporary);
+elsewhere (GPU, TPU), or with ``backend="xla"``, the XLA formulation below. The two agree to float
+rounding; derivatives always come from the XLA formulation.
+
 Speed on XLA:CPU. Scatter is the whole cost: XLA:CPU scatters one element at a time, and random
 read-modify-writes over a 20-40 MB grid miss the cache, and every large temporary is page-faulted
 afresh on each call. So (:func:`_splat`) the grid is laid out ``(bins, H, W)`` while scattering
@@ -41,6 +47,7 @@ import numpy as np
 
 __all__ = [
     "voxel_grid",
+    "voxel_backend",
     "voxel_grid_numpy",
     "pad_events",
     "capacity_bucket",
@@ -283,6 +290,16 @@ def _time_weights_numpy(x, y, t, valid, *, bins, height, width):
 
 
 BACKENDS = ("auto", "xla", "numba")
+
+
+def voxel_backend() -> str:
+    """What ``backend="auto"`` runs on JAX's default device: ``"numba"`` on a CPU when numba imports,
+    else ``"xla"``."""
+    import jax
+
+    from ematch_jax import _voxel_numba
+
+    return "numba" if jax.default_backend() == "cpu" and _voxel_numba.available() else "xla"
 
 
 def _voxel_impl(x, y, t, p, valid, tw, xy, *, bins, height, width, standardize, method, backend):

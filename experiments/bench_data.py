@@ -4,10 +4,11 @@
     python experiments/bench_data.py --quick    # smoke run: small sizes, few repeats
 
 Voxelisation: ``ematch_jax.voxel.voxel_grid`` jitted on device-resident padded inputs (after
-warm-up, median of repeats) for both scatter formulations, the same call from NumPy inputs (host
-transfer included: what the dataset does), and a plain NumPy ``np.add.at`` implementation of the
-same definition (``voxel_grid_numpy``), all in this run on uniformly random events (worst case for
-cache locality; real events cluster). Dataset: a small DSEC-format set written here with h5py
+warm-up, median of repeats, wall and CPU time) for each backend: the numba CPU kernel (what
+``backend="auto"`` picks on a CPU; ``auto_backend`` says which) and both XLA scatter formulations;
+the default call from NumPy inputs (host transfer included: what the dataset does), and a plain
+NumPy ``np.add.at`` implementation of the same definition (``voxel_grid_numpy``), all in this run
+on uniformly random events (worst case for cache locality; real events cluster). Dataset: a small DSEC-format set written here with h5py
 (random events at ``--events-per-window`` per 100 ms, random flow PNGs), read through
 ``DSECFlow`` from the raw event files and from caches written by ``build_cache`` (float32, float16).
 """
@@ -54,27 +55,30 @@ def bench_voxels(n: int, *, height: int, width: int, bins: int, repeats: int, nu
     import jax
     import jax.numpy as jnp
 
-    from ematch_jax.voxel import pad_events, voxel_grid, voxel_grid_numpy
+    from ematch_jax.voxel import pad_events, voxel_backend, voxel_grid, voxel_grid_numpy
 
     ev = random_events(n, height, width)
     pe = pad_events(ev)
     dev = {k: jnp.asarray(v) for k, v in pe.items()}
-    out = {"events": n, "capacity": int(len(pe["x"])), "grid": [height, width, bins]}
+    out = {"events": n, "capacity": int(len(pe["x"])), "grid": [height, width, bins],
+           "auto_backend": voxel_backend()}
     ref = None
-    for method in ("packed", "corners"):
-        f = jax.jit(lambda x, y, t, p, m, method=method: voxel_grid(x, y, t, p, valid=m, bins=bins, height=height,
-                                                                     width=width, method=method))
+    variants = [("numba", dict(backend="numba"))] if voxel_backend() == "numba" else []
+    variants += [("xla_packed", dict(backend="xla", method="packed")), ("xla_corners", dict(backend="xla", method="corners"))]
+    for name, opts in variants:
+        f = jax.jit(lambda x, y, t, p, m, opts=opts: voxel_grid(x, y, t, p, valid=m, bins=bins, height=height,
+                                                                 width=width, **opts))
         args = (dev["x"], dev["y"], dev["t"], dev["p"], dev["valid"])
         t_c = time.perf_counter()
         r = jax.block_until_ready(f(*args))
-        out[f"{method}_compile_s"] = round(time.perf_counter() - t_c, 3)
+        out[f"{name}_compile_s"] = round(time.perf_counter() - t_c, 3)
         jax.block_until_ready(f(*args))
         dt = _median_time(lambda: jax.block_until_ready(f(*args)), repeats)
-        out[f"jax_{method}_ms"] = round(dt * 1e3, 2)
-        out[f"jax_{method}_Mev_s"] = round(n / dt / 1e6, 2)
-        out[f"jax_{method}_cpu_ms"] = round(_CPU["last"] * 1e3, 2)
+        out[f"jax_{name}_ms"] = round(dt * 1e3, 2)
+        out[f"jax_{name}_Mev_s"] = round(n / dt / 1e6, 2)
+        out[f"jax_{name}_cpu_ms"] = round(_CPU["last"] * 1e3, 2)
         ref = np.asarray(r) if ref is None else ref
-        out[f"{method}_max_diff_vs_packed"] = float(np.abs(np.asarray(r) - ref).max())
+        out[f"{name}_max_diff_vs_{variants[0][0]}"] = float(np.abs(np.asarray(r) - ref).max())
     # what DSECFlow does: NumPy events in, NumPy voxels out (padding and host<->device included)
     np.asarray(voxel_grid(pe["x"], pe["y"], pe["t"], pe["p"], valid=pe["valid"], bins=bins, height=height, width=width))
     dt = _median_time(lambda: np.asarray(voxel_grid(**{k: v for k, v in pad_events(ev).items() if k != "valid"},
@@ -88,7 +92,9 @@ def bench_voxels(n: int, *, height: int, width: int, bins: int, repeats: int, nu
     out["numpy_add_at_ms"] = round(dt_np * 1e3, 1)
     out["numpy_add_at_Mev_s"] = round(n / dt_np / 1e6, 2)
     out["numpy_add_at_cpu_ms"] = round(_CPU["last"] * 1e3, 1)
-    out["speedup_packed_vs_numpy"] = round(dt_np / (out["jax_packed_ms"] / 1e3), 1)
+    best = variants[0][0]
+    out[f"speedup_{best}_vs_numpy"] = round(dt_np / (out[f"jax_{best}_ms"] / 1e3), 1)
+    out[f"speedup_{best}_vs_xla_packed"] = round(out["jax_xla_packed_ms"] / out[f"jax_{best}_ms"], 2)
     v_np = voxel_grid_numpy(ev["x"], ev["y"], ev["t"], ev["p"], bins=bins, height=height, width=width)
     out["max_diff_vs_numpy"] = float(np.abs(ref - v_np).max())
     return out
