@@ -115,63 +115,119 @@ if _nb is not None:
                         return i, j
         return -1, -1
 
+    BLOCK = 256  # events per vectorised block of the counting sort's passes
+
+    @_njit
+    def _block_bands(xs, ys, vs, width, height, band_shift, band):
+        """``band[k]``: output band of event ``k``'s lower row, -1 if the event is not valid."""
+        for k in range(xs.shape[0]):
+            xv = xs[k]
+            yv = ys[k]
+            ok = (vs[k] != 0) & (xv >= 0) & (xv < width) & (yv >= 0) & (yv < height)
+            yf = np.floor(yv) if ok else 0.0
+            band[k] = (np.int32(yf) >> band_shift) if ok else -1
+
     @_njit
     def _count_bands(x, y, valid, width, height, band_shift, i0, i1, hist):
         """``hist[k]`` += number of valid events in ``[i0, i1)`` whose lower row ``floor y`` is in band ``k``."""
-        xs = x[i0:i1]
-        ys = y[i0:i1]
-        vs = valid[i0:i1]
-        for i in range(xs.shape[0]):
-            yv = ys[i]
-            if _ok(xs[i], yv, vs[i], width, height):
-                hist[np.int64(yv) >> band_shift] += 1  # yv >= 0: truncation is floor
+        band = np.empty(BLOCK, np.int32)
+        for k0 in range(i0, i1, BLOCK):
+            k1 = min(k0 + BLOCK, i1)
+            bb = band[:k1 - k0]
+            _block_bands(x[k0:k1], y[k0:k1], valid[k0:k1], width, height, band_shift, bb)
+            for k in range(bb.shape[0]):
+                if bb[k] >= 0:
+                    hist[bb[k]] += 1
 
-    def _time_int(t, i, t_first, t_last, span, bins, one):
-        """Integer clock: exact floor and remainder of ``(bins - 1) (t - t_first) / span``."""
-        num = (bins - 1) * (np.int64(t[i]) - np.int64(t_first))
-        sp = np.int64(span)
-        q = np.int64(np.floor(np.float64(num) * (1.0 / np.float64(sp))))  # within 1 of the floor
-        r = num - q * sp
-        if sp > 0:
-            if r < 0:
-                q -= 1
-                r += sp
-            elif r >= sp:
-                q += 1
-                r -= sp
-        else:
-            if r > 0:
-                q -= 1
-                r += sp
-            elif r <= sp:
-                q += 1
-                r -= sp
-        # r / sp rounded to the output precision (for float32: a float64 quotient rounded once more,
-        # the correctly rounded float32 quotient but in cases of probability ~2**-29)
-        return q, one.dtype.type(np.float64(r) * (1.0 / np.float64(sp)))
+    def _times_int(ts, t_first, t_last, span, bins, t0, ft):
+        """Integer clock: exact floor ``t0`` and fraction ``ft`` of ``(bins - 1) (t - t_first) / span``
+        (float64 arithmetic, exact for ``|(bins - 1)(t - t_first)| < 2**53``)."""
+        sp = np.float64(span)
+        sg = 1.0 if sp > 0 else -1.0  # floor(a / b) = floor(-a / -b): make the divisor positive
+        spf = sp * sg
+        inv = 1.0 / spf
+        tf0 = np.float64(t_first)
+        bm1 = np.float64(bins - 1)
+        top = np.float64(bins + 1)
+        ty = ft.dtype.type
+        for k in range(ts.shape[0]):
+            num = bm1 * (np.float64(ts[k]) - tf0) * sg
+            q = np.floor(num * inv)  # within 1 of the floor
+            r = num - q * spf
+            neg = r < 0
+            q = q - 1.0 if neg else q
+            r = r + spf if neg else r
+            big = r >= spf
+            q = q + 1.0 if big else q
+            r = r - spf if big else r
+            t0[k] = np.int32(min(max(q, -2.0), top))  # far outside: both weights are 0 anyway
+            ft[k] = ty(r * inv)
 
-    def _time_float(t, i, t_first, t_last, span, bins, one):
+    def _times_float(ts, t_first, t_last, span, bins, t0, ft):
         """Float clock: ``t* = (bins - 1) (t - t_first) / span`` in t's precision, ends exact."""
-        tv = t[i]
-        tt = t.dtype.type
-        if tv == t_first:
-            ts = tt(0)
-        elif tv == t_last:
-            ts = tt(bins - 1)
-        else:
-            ts = tt(bins - 1) * (tv - t_first) / span
-        if not (ts >= -2 and ts <= bins + 1):  # far outside (unsorted events) or NaN: zero weights
-            ts = tt(-2)
-        tf = np.floor(ts)
-        return np.int64(tf), one.dtype.type(ts - tf)
+        tt = ts.dtype.type
+        bm1 = tt(bins - 1)
+        lo = tt(-2)
+        top = tt(bins + 1)
+        ty = ft.dtype.type
+        for k in range(ts.shape[0]):
+            tv = ts[k]
+            v = bm1 * (tv - t_first) / span
+            v = bm1 if tv == t_last else v
+            v = tt(0) if tv == t_first else v
+            v = v if ((v >= lo) & (v <= top)) else lo  # far outside (unsorted events) or NaN: weights 0
+            f = np.floor(v)
+            t0[k] = np.int32(f)
+            ft[k] = ty(v - f)
 
-    def _time(t, i, t_first, t_last, span, bins, one):
-        """``(t0, ft)`` for event ``i``: :func:`_time_int` or :func:`_time_float` by t's dtype."""
+    def _times(ts, t_first, t_last, span, bins, t0, ft):
+        """Lower temporal bin and fraction of a block of events: :func:`_times_int` or
+        :func:`_times_float` by t's dtype."""
         raise NotImplementedError("numba only")
 
-    @_overload(_time, jit_options=dict(nogil=True, boundscheck=False, error_model="numpy"))
-    def _time_overload(t, i, t_first, t_last, span, bins, one):
-        return _time_int if isinstance(t.dtype, _t.Integer) else _time_float
+    @_overload(_times, jit_options=dict(nogil=True, boundscheck=False, error_model="numpy"))
+    def _times_overload(ts, t_first, t_last, span, bins, t0, ft):
+        return _times_int if isinstance(ts.dtype, _t.Integer) else _times_float
+
+    @_njit
+    def _block_records(xs, ys, ps, vs, width, height, bins, band_shift, t0, ft, bi, bf):
+        """Per event of a block: ``bi[:, k] = (band or -1, y0 << 16 | x0, tp)``, ``bf[:, k] =`` the four
+        spatial weights (``pol * kx * ky``: corners ``(x0, y0), (x0 + 1, y0), (x0, y0 + 1), (x0 + 1,
+        y0 + 1)``), then the weights of bins ``tp`` and ``tp + 1``; ``tp, tp + 1`` is the pair of bins inside
+        ``[0, bins)`` that receives the event's temporal corners ``t0, t0 + 1`` (at the ends one weight
+        of the pair is an exact zero)."""
+        ty = bf.dtype.type
+        zero = ty(0)
+        one = ty(1)
+        single = bins == 1
+        for k in range(xs.shape[0]):
+            xv = xs[k]
+            yv = ys[k]
+            ok = (vs[k] != 0) & (xv >= 0) & (xv < width) & (yv >= 0) & (yv < height)
+            xf = np.floor(xv) if ok else zero
+            yf = np.floor(yv) if ok else zero
+            y0 = np.int32(yf)
+            bi[0, k] = (y0 >> band_shift) if ok else -1
+            bi[1, k] = (y0 << _SHIFT) | np.int32(xf)
+            tk = t0[k]
+            fk = ft[k]
+            w_lo = (one - fk) if ((tk >= 0) & (tk < bins)) else zero  # bin t0
+            w_hi = fk if ((tk + 1 >= 0) & (tk + 1 < bins)) else zero  # bin t0 + 1
+            lo_edge = single | (tk < 0)
+            hi_edge = tk >= bins - 1
+            bi[2, k] = 0 if lo_edge else ((bins - 2) if hi_edge else tk)
+            fx = xv - xf
+            fy = yv - yf
+            gx = one - fx
+            gy = one - fy
+            pv = ps[k]
+            pol = -one if pv == 0 else pv
+            bf[0, k] = pol * gx * gy  # the XLA formulation's products: pol * kx * ky
+            bf[1, k] = pol * fx * gy
+            bf[2, k] = pol * gx * fy
+            bf[3, k] = pol * fx * fy
+            bf[4, k] = w_lo if single else (w_hi if (tk < 0) else (zero if hi_edge else w_lo))
+            bf[5, k] = zero if lo_edge else (w_lo if hi_edge else w_hi)
 
     @_njit
     def _write_records(x, y, t, p, valid, width, height, bins, band_shift, i0, i1, pos, rec, code, i_first,
@@ -179,54 +235,33 @@ if _nb is not None:
         """One record per valid event of ``[i0, i1)`` at ``pos[band]`` (then incremented): the stable
         counting sort by band. A record is 8 lanes: ``code`` (the int view of ``rec``) lane 0 holds
         ``y0 << 16 | x0``, lane 1 the first bin ``tp`` of the pair of bins that receive the event;
-        ``rec`` lanes 2-6 hold ``fx, fy, pol`` and the weights of bins ``tp`` and ``tp + 1``."""
-        one = rec[0, :1].copy()
-        ty = rec.dtype.type
+        ``rec`` lanes 2-7 hold the four spatial weights and the weights of bins ``tp`` and ``tp + 1``
+        (:func:`_block_records`). Computed a block at a time in branch-free loops (vectorised), then
+        scattered."""
         t_first = t[i_first]
         t_last = t[i_last]
         span = t_last - t_first
-        zero = ty(0)
-        xs = x[i0:i1]
-        ys = y[i0:i1]
-        vs = valid[i0:i1]
-        ps = p[i0:i1]
-        for k in range(xs.shape[0]):
-            xv = xs[k]
-            yv = ys[k]
-            if not _ok(xv, yv, vs[k], width, height):
-                continue
-            i = i0 + k
-            xf = np.floor(xv)
-            yf = np.floor(yv)
-            if span == 0:
-                t0 = np.int64(0)
-                ft = zero
-            else:
-                t0, ft = _time(t, i, t_first, t_last, span, bins, one)
-            pv = ps[k]
-            y0 = np.int64(yf)
-            b = y0 >> band_shift
-            j = pos[b]
-            pos[b] = j + 1
-            w_lo = ty(1) - ft if (t0 >= 0 and t0 < bins) else zero  # bin t0
-            w_hi = ft if (t0 + 1 >= 0 and t0 + 1 < bins) else zero  # bin t0 + 1
-            # the pair of bins (tp, tp + 1) that receives them, inside [0, bins): at the ends one
-            # weight of the pair is an exact zero
-            if bins == 1:
-                tp, a, b = 0, w_lo, zero
-            elif t0 < 0:
-                tp, a, b = 0, w_hi, zero
-            elif t0 >= bins - 1:
-                tp, a, b = bins - 2, zero, w_lo
-            else:
-                tp, a, b = t0, w_lo, w_hi
-            code[j, 0] = (y0 << _SHIFT) | np.int64(xf)
-            code[j, 1] = tp
-            rec[j, 2] = xv - xf
-            rec[j, 3] = yv - yf
-            rec[j, 4] = -ty(1) if pv == 0 else pv
-            rec[j, 5] = a
-            rec[j, 6] = b
+        t0 = np.zeros(BLOCK, np.int32)
+        ft = np.zeros(BLOCK, rec.dtype)
+        bi = np.empty((3, BLOCK), np.int32)
+        bf = np.empty((6, BLOCK), rec.dtype)
+        for k0 in range(i0, i1, BLOCK):
+            k1 = min(k0 + BLOCK, i1)
+            m = k1 - k0
+            if span != 0:
+                _times(t[k0:k1], t_first, t_last, span, bins, t0[:m], ft[:m])
+            _block_records(x[k0:k1], y[k0:k1], p[k0:k1], valid[k0:k1], width, height, bins, band_shift,
+                           t0[:m], ft[:m], bi[:, :m], bf[:, :m])
+            for k in range(m):
+                b = bi[0, k]
+                if b < 0:
+                    continue
+                j = pos[b]
+                pos[b] = j + 1
+                code[j, 0] = bi[1, k]
+                code[j, 1] = bi[2, k]
+                for lane in range(6):
+                    rec[j, 2 + lane] = bf[lane, k]
 
     @_njit
     def _corner(out, o, pair, w, a, b):
@@ -244,7 +279,6 @@ if _nb is not None:
         rowlen = width * bins
         out[r0 * rowlen:r1 * rowlen] = 0
         spill[:] = 0
-        ty = out.dtype.type
         mask = (1 << _SHIFT) - 1
         pair = bins > 1
         recs = rec[j0:j1]
@@ -254,28 +288,23 @@ if _nb is not None:
             y0 = c >> _SHIFT
             x0 = c & mask
             tp = codes[j, 1]
-            fx = recs[j, 2]
-            fy = recs[j, 3]
-            pol = recs[j, 4]
-            a = recs[j, 5]
-            b = recs[j, 6]
-            gx = ty(1) - fx
-            gy = ty(1) - fy
+            a = recs[j, 6]
+            b = recs[j, 7]
             right = x0 + 1 < width
             o = y0 * rowlen + x0 * bins + tp
-            _corner(out, o, pair, pol * gx * gy, a, b)
+            _corner(out, o, pair, recs[j, 2], a, b)
             if right:
-                _corner(out, o + bins, pair, pol * fx * gy, a, b)
+                _corner(out, o + bins, pair, recs[j, 3], a, b)
             if y0 + 1 < r1:
                 o += rowlen
-                _corner(out, o, pair, pol * gx * fy, a, b)
+                _corner(out, o, pair, recs[j, 4], a, b)
                 if right:
-                    _corner(out, o + bins, pair, pol * fx * fy, a, b)
-            else:
+                    _corner(out, o + bins, pair, recs[j, 5], a, b)
+            else:  # the band's last row: lower corners to the spill row
                 o = x0 * bins + tp
-                _corner(spill, o, pair, pol * gx * fy, a, b)
+                _corner(spill, o, pair, recs[j, 4], a, b)
                 if right:
-                    _corner(spill, o + bins, pair, pol * fx * fy, a, b)
+                    _corner(spill, o + bins, pair, recs[j, 5], a, b)
 
     @_njit_reassoc
     def _moments(out, lo, hi, stats):

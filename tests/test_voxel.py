@@ -181,6 +181,31 @@ def test_numba_degenerate_windows():
         np.testing.assert_array_equal(b != 0, a != 0)
 
 
+def test_numba_concurrent_calls():
+    """Threads voxelising at once (the loader's workers): more callers than scratch buffers, same grids."""
+    import threading
+
+    _have_numba()
+    wins = [pad_events(dict(zip("xytp", _events(400 + 150 * i, seed=20 + i))), capacity=2048) for i in range(8)]
+    one = lambda w: np.asarray(voxel_grid(w["x"], w["y"], w["t"], w["p"], valid=w["valid"], bins=B, height=H,  # noqa: E731
+                                          width=W, backend="numba"))
+    ref = [one(w) for w in wins]
+    bad = []
+
+    def work(k):
+        for r in range(3):
+            i = (k + r) % len(wins)
+            if not np.array_equal(one(wins[i]), ref[i]):
+                bad.append(i)
+
+    threads = [threading.Thread(target=work, args=(k,)) for k in range(6)]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join()
+    assert not bad
+
+
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_gradients(backend):
     from jax.test_util import check_grads
