@@ -149,6 +149,9 @@ def test_numba_backend_matches_xla(standardize):
     np.testing.assert_allclose(b, a, atol=2e-6, rtol=0)
     np.testing.assert_array_equal(b != 0, a != 0)
     np.testing.assert_array_equal(np.asarray(f(*args, backend="numba")), b)  # deterministic
+    from ematch_jax._voxel_numba import voxel_numpy  # the same stages driven from Python, one thread
+
+    np.testing.assert_array_equal(voxel_numpy(*(pe[k] for k in ("x", "y", "t", "p", "valid")), **kw), b)
     np.testing.assert_allclose(b, voxel_grid_numpy(x, y, t, p, **kw), atol=2e-5, rtol=0)
     # unsorted events, float32 times (traced), -1/+1 polarity, an all-invalid window
     perm = np.random.default_rng(8).permutation(2500)
