@@ -213,11 +213,13 @@ def voxel_grid(x, y, t, p, *, bins: int, height: int, width: int, valid=None,
       standardize: apply the release's standardisation (default True).
       method: XLA formulation, ``"packed"`` (default, 4 complex scatters per event) or
         ``"corners"`` (8 scalar scatters).
-      backend: ``"auto"`` (default): the numba kernel (:mod:`ematch_jax._voxel_numba`) when the
-        program runs on a CPU and numba imports, the XLA formulation elsewhere (GPU, TPU);
-        ``"xla"``: always XLA; ``"numba"``: always the kernel (CPU only). The two agree to float
-        rounding; gradients are the XLA formulation's either way. NumPy float64 coordinates or
-        fractional float64 timestamps take the exact host path above, whose scatter is XLA's.
+      backend: ``"auto"`` (default): the numba kernel (:mod:`ematch_jax._voxel_numba`) when JAX's
+        default backend is the CPU and numba imports (:func:`voxel_backend`), the XLA formulation
+        otherwise (GPU, TPU: the program then holds no custom call) and for inputs the kernel does
+        not take (unsigned 32/64-bit clocks; NumPy float64 coordinates or fractional float64
+        timestamps, whose exact host path above scatters with XLA); ``"xla"``: always XLA;
+        ``"numba"``: the kernel (CPU only; an error for inputs it does not take). The two agree to
+        float rounding; derivatives are the XLA formulation's either way.
 
     Returns:
       ``(height, width, bins)`` float32 (float64 for float64 inputs under x64). Jit-able and
@@ -310,25 +312,37 @@ def _voxel_impl(x, y, t, p, valid, tw, xy, *, bins, height, width, standardize, 
     if backend not in BACKENDS:
         raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
     kw = dict(bins=bins, height=height, width=width, standardize=standardize, method=method)
+    if backend == "auto":  # on a GPU / TPU machine the program holds no custom call at all
+        backend = "numba" if voxel_backend() == "numba" else "xla"
+        pick = "platform"
+    else:
+        pick = backend
     if backend == "xla" or tw is not None or xy is not None or x.shape[0] == 0:
         return _voxel_xla(x, y, t, p, valid, tw, xy, **kw)
     from ematch_jax import _voxel_numba
 
     if not _voxel_numba.available():
-        if backend == "numba":
-            raise RuntimeError("voxel_grid(backend='numba'): numba is not installed (pip install numba)")
-        return _voxel_xla(x, y, t, p, valid, tw, xy, **kw)
+        raise RuntimeError("voxel_grid(backend='numba'): numba is not installed (pip install numba)")
     dtype = jnp.result_type(x.dtype, y.dtype, p.dtype, jnp.float32)
     if not jnp.issubdtype(dtype, jnp.floating) or dtype not in (jnp.float32, jnp.float64):
         dtype = jnp.float32
     x, y, p = (a.astype(dtype) for a in (x, y, p))
-    if jnp.issubdtype(t.dtype, jnp.integer):
+    tname = t.dtype.name
+    if jnp.issubdtype(t.dtype, jnp.signedinteger) or (jnp.issubdtype(t.dtype, jnp.unsignedinteger)
+                                                       and t.dtype.itemsize < 4):
         t = t.astype(jnp.int64 if t.dtype.itemsize == 8 else jnp.int32)
-    elif t.dtype not in (jnp.float32, jnp.float64):
+        tname = t.dtype.name
+    elif jnp.issubdtype(t.dtype, jnp.floating) and t.dtype not in (jnp.float32, jnp.float64):
         t = t.astype(dtype)
+        tname = t.dtype.name
     valid = jnp.ones(x.shape, bool) if valid is None else valid.astype(bool)
+    if (dtype.name, tname) not in _voxel_numba.COMBOS:  # e.g. uint32 clocks: the XLA formulation
+        if pick == "numba":
+            raise ValueError(f"voxel_grid(backend='numba'): no kernel for coordinates {dtype.name}, time "
+                             f"{tname} (have {_voxel_numba.COMBOS})")
+        return _voxel_xla(x, y, t, p, valid, None, None, **kw)
     fn = _numba_voxels(**kw)
-    if backend == "numba":
+    if pick == "numba":
         return fn(x, y, t, p, valid)
     from jax import lax
 
