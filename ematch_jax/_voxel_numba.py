@@ -260,8 +260,12 @@ if _nb is not None:
                 pos[b] = j + 1
                 code[j, 0] = bi[1, k]
                 code[j, 1] = bi[2, k]
-                for lane in range(6):
-                    rec[j, 2 + lane] = bf[lane, k]
+                rec[j, 2] = bf[0, k]
+                rec[j, 3] = bf[1, k]
+                rec[j, 4] = bf[2, k]
+                rec[j, 5] = bf[3, k]
+                rec[j, 6] = bf[4, k]
+                rec[j, 7] = bf[5, k]
 
     @_njit
     def _corner(out, o, pair, w, a, b):
