@@ -15,13 +15,15 @@ Algorithm (``N`` events, output ``(H, W, B)`` float32 or float64):
 1. first and last valid event (the release's ``t[0]``, ``t[-1]``) and the time span;
 2. stable counting sort of the valid events by output band (at most :data:`MAX_BANDS` bands of
    ``2**k`` rows: few write streams): one pass counts per event chunk, one pass writes an 8-lane
-   record per event (``y0 << 16 | x0``, ``t0 + 1``, ``fx``, ``fy``, polarity, the two temporal
-   weights, computed as the XLA formulation does: exact integer floor for integer clocks);
-3. each band of the output (~1.2 MB at 640x15, stays in cache) is zeroed and receives its records'
-   2x2x2 corners in event order (the two temporal neighbours of a corner are adjacent in the
-   ``(H, W, B)`` layout and go as one 2-lane vector add); the lower corners of the band's last row
-   go to a spill row that is added to the next band's first row afterwards; count, sum and sum of
-   squares of the non-zero cells are taken per band while it is in cache (float64);
+   record per event (``y0 << 16 | x0``, the pair of bins ``tp, tp + 1`` it feeds, its four spatial
+   weights ``pol * kx * ky`` and two temporal weights, the XLA formulation's float operations, with
+   an exact integer floor for integer clocks); both passes work a block of 256 events at a time in
+   branch-free, vectorised loops, then scatter;
+3. each band of the output (16 rows at 480x640x15: 0.6 MB, stays in cache) is zeroed and receives
+   its records' 2x2x2 corners in event order (the two temporal neighbours of a corner are adjacent
+   in the ``(H, W, B)`` layout and go as one 2-lane vector multiply-add); the lower corners of the
+   band's last row go to a spill row that is added to the next band's first row afterwards; count,
+   sum and sum of squares of the non-zero cells are taken per band while it is in cache (float64);
 4. the global mean and deviation; the non-zero cells are standardised in place.
 
 Each stage is a list of work items (event chunks, bands) run on XLA's own CPU thread pool
@@ -53,7 +55,7 @@ __all__ = ["available", "voxel_ffi", "voxel_numpy", "MAX_BANDS", "CHUNKS"]
 
 CHUNKS = 8  # event chunks of the counting sort (work items; per-chunk band histograms)
 MAX_BANDS = 32  # output bands: write streams of the counting sort (more defeat the prefetcher)
-_SHIFT = 16  # record code: x0 << 16 | (t0 + 1); needs width < 2**15 and bins < 2**16 - 1
+_SHIFT = 16  # record code: y0 << 16 | x0 (int32 for float32 grids): width <= 2**16, height <= 2**15
 
 try:  # numba is optional: without it voxel_grid uses the XLA formulation
     import numba as _nb
@@ -1010,8 +1012,9 @@ def voxel_ffi(x, y, t, p, valid, *, bins: int, height: int, width: int, standard
     import jax
     import jax.numpy as jnp
 
-    if width >= 1 << _SHIFT or bins + 1 >= 1 << 31:
-        raise ValueError(f"ematch_jax/_voxel_numba.py: width {width} >= {1 << _SHIFT} is not supported")
+    if width > 1 << _SHIFT or height > 1 << 15:
+        raise ValueError(f"ematch_jax/_voxel_numba.py: grid {height}x{width} is too large for the kernel "
+                         f"(at most {1 << 15} rows and {1 << _SHIFT} columns)")
     name = _target(x.dtype, t.dtype)
     params = jnp.asarray([int(bool(standardize)), int(MAX_HELPERS)], jnp.int32)
     return jax.ffi.ffi_call(name, jax.ShapeDtypeStruct((height, width, bins), x.dtype),
