@@ -21,11 +21,12 @@ def _axis_table(n: int, num_pos_feats: int, temperature: float, dtype) -> np.nda
     """``(n, F)`` NumPy table of one axis, computed at trace time (shapes are static).
 
     The arguments ``(i + 1) / (n + 1e-6) * 2 pi / dim_t`` are formed with IEEE operations in
-    ``dtype`` in the release's order (float32 arithmetic matches PyTorch's bit for bit), ``dim_t``
+    ``dtype`` in the release's order (float32 arithmetic matches PyTorch's bit for bit); ``dim_t``
     and the sines and cosines are evaluated in float64 and rounded once to ``dtype``, i.e. correctly
-    rounded, as PyTorch's float32 ``pow``, ``sin`` and ``cos`` give them here.
-    (XLA's float32 ``sin`` differs from that in about a quarter of the entries, which the random-
-    weight parity fixture amplifies to 1e-5 px.)
+    rounded. PyTorch's float32 ``pow`` gives the same ``dim_t``; its float32 ``sin`` / ``cos`` (CPU)
+    differ from correctly rounded values by an ulp in about 4% of the entries, XLA's float32 ``sin``
+    in about a quarter, and the random-weight parity fixture amplifies such ulps to ~1e-5 px
+    (``tests/test_parity.py``).
     """
     t = np.dtype(dtype).type
     embed = np.arange(1, n + 1, dtype=dtype) / (t(n) + t(1e-6)) * t(2 * math.pi)
