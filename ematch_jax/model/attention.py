@@ -115,12 +115,14 @@ class LayerNorm(nnx.Module):
         work = jnp.promote_types(x.dtype, jnp.float32)
         xf = x.astype(work)
         avg = jnp.full((x.shape[-1], 1), 1.0 / x.shape[-1], work)
-        mean = xf @ avg                                                   # (..., 1)
+        # HIGHEST: full float32 statistics on GPUs too (their default float32 dot is TF32)
+        dot = lambda a: jnp.matmul(a, avg, precision=jax.lax.Precision.HIGHEST)  # noqa: E731
+        mean = dot(xf)                                                    # (..., 1)
         centred = xf - mean
-        var = jnp.square(centred) @ avg
+        var = dot(jnp.square(centred))
         y = centred * jax.lax.rsqrt(var + jnp.asarray(self.epsilon, work))
         y = y * self.scale[...].astype(work) + self.bias[...].astype(work)
-        return y.astype(jnp.promote_types(self.dtype, x.dtype) if self.dtype is None else self.dtype)
+        return y.astype(self.dtype or x.dtype)
 
 
 class MLP(nnx.Module):
