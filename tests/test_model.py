@@ -107,6 +107,29 @@ def test_official_and_corrected_differ_only_where_documented():
     assert np.abs(do[1] - dc[1]).max() > 1e-6
 
 
+@pytest.mark.parametrize("compat", ["official", "corrected"])
+def test_dead_disparity_head_gets_a_gradient_only_when_corrected(compat):
+    """A refinement head whose update drives every disparity below 0 predicts 0 in both modes; the
+    release's clamp then passes no gradient to it (it can never recover), the corrected one does."""
+    model = EMatch(get_config("tiny", compat=compat, multi_scale=False, use_sca=False, tasks=("disparity",)),
+                   rngs=nnx.Rngs(0))
+    model.refine_disparity.flow_head.conv2.bias[...] = jnp.full((1,), -1e3)
+    graphdef, params = nnx.split(model)
+    v0, v1 = _inputs()
+
+    def loss(p):
+        preds = forward(graphdef, p, v0, v1, task="disparity", train=True)
+        return jnp.mean(jnp.abs(preds[-1] - 3.0)), preds
+
+    (value, preds), grads = jax.jit(jax.value_and_grad(loss, has_aux=True))(params)
+    assert float(jnp.abs(preds[-1]).max()) == 0.0 and float(preds[0].min()) >= 0.0  # same values in both modes
+    g = float(grads["refine_disparity"]["flow_head"]["conv2"]["bias"][...][0])
+    if compat == "official":
+        assert g == 0.0
+    else:
+        assert g < 0.0  # descent raises the bias: the head comes back
+
+
 @pytest.mark.parametrize("switch", ["use_trn", "use_convgru", "use_sca", "use_self_attn", "use_cross_attn",
                                     "use_ffn", "use_position", "multi_scale", "use_refinement"])
 def test_ablation_switches_build_and_run(switch):

@@ -39,7 +39,8 @@ class EMatchConfig:
       ``hidden_dim`` / ``context_dim`` (ConvGRU state and context), ``motion_channels``
       ``(convc1, convc2, convf1, convf2, out)``, ``upsampler_channels``.
     - ``tasks``: heads present; ``compat``: ``'official'`` reproduces the release with its quirks,
-      ``'corrected'`` (default) looks disparity up at ``(x - d, y)`` and only the residual at scale 1.
+      ``'corrected'`` (default) looks disparity up at ``(x - d, y)`` and only the residual at scale 1,
+      and clamps disparity at 0 with a straight-through gradient (``model.ematch.clamp_disparity``).
     - ablations (paper Table 4): ``use_trn`` (False: plain CNN on the stacked bins), ``use_convgru``
       (False: the groups pass the same conv stack independently, no recurrence/FPN, and the 1/8 and
       1/4 features are summed over groups), ``use_sca``, ``use_self_attn``, ``use_cross_attn``

@@ -128,7 +128,7 @@ class EMatch(nnx.Module):
             if base is not None:
                 flow = base + flow
             if is_disp:
-                flow = jnp.maximum(flow, 0)
+                flow = clamp_disparity(flow, cfg.compat)
 
             mask = None
             if last_scale:
@@ -164,7 +164,7 @@ class EMatch(nnx.Module):
                 delta = delta.astype(acc)
                 new = flow + delta
                 if is_disp:
-                    clamped = jnp.maximum(new, 0)
+                    clamped = clamp_disparity(new, cfg.compat)
                     offset = offset + delta + (clamped - new)
                     new = clamped
                 else:
@@ -179,6 +179,22 @@ class EMatch(nnx.Module):
 
         out = jnp.stack(preds, axis=0) if train else preds[-1]
         return out[..., 0] if is_disp else out
+
+
+def clamp_disparity(d: jax.Array, compat: str = "corrected") -> jax.Array:
+    """``max(d, 0)`` (any shape): disparity is kept non-negative after every match and update.
+
+    ``compat='official'``: the release's ``clamp(min=0)``, whose gradient is 0 wherever ``d < 0``.
+    ``'corrected'``: the same values with a straight-through gradient (1 everywhere). With the zero
+    gradient a refinement head whose updates overshoot below 0 on every pixel gets no gradient
+    again and stays dead: its predictions are 0 for the rest of training (seen in the tiny demo at
+    lr 8e-4: both refinement outputs 0 within the first 30 steps and for good, held-out MAE 4.45 px,
+    the mean disparity, while the matching stage under them reached 0.92 px).
+    """
+    clamped = jnp.maximum(d, 0)
+    if compat == "official":
+        return clamped
+    return d + jax.lax.stop_gradient(clamped - d)
 
 
 def forward(graphdef, params, v0, v1, *, task: str = "flow", train: bool = False):
