@@ -5,6 +5,12 @@ For a ``(h, w)`` grid (the release's ``PositionEmbeddingSine(num_pos_feats, norm
 ``dim_t[i] = temperature ** (2 * (i // 2) / F)``, and per axis the features
 ``[sin(a / dim_t[0]), cos(a / dim_t[1]), sin(a / dim_t[2]), cos(a / dim_t[3]), ...]`` (the sin of the
 even and the cos of the odd frequencies, interleaved); channels are ``cat[pos_y, pos_x]``.
+
+``trig`` chooses how the float32 sines and cosines are rounded: ``'numpy'`` rounds float64 values once
+(correctly rounded); ``'mkl'`` calls Intel MKL's vector math in high-accuracy mode, which is what
+PyTorch's CPU kernels call, so the tables equal the release's bit for bit (``ematch_jax._mkl``);
+``'auto'`` (the default) is ``'mkl'`` where MKL loads and ``'numpy'`` elsewhere. The two differ by one
+ulp in about 4% of the entries; only float64 parity with the release can tell them apart.
 """
 from __future__ import annotations
 
@@ -14,18 +20,32 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["sine_position_encoding", "add_position"]
+__all__ = ["sine_position_encoding", "add_position", "TRIG_MODES", "resolve_trig"]
+
+TRIG_MODES = ("auto", "mkl", "numpy")
 
 
-def _axis_table(n: int, num_pos_feats: int, temperature: float, dtype) -> np.ndarray:
+def resolve_trig(trig: str) -> str:
+    """``'mkl'`` or ``'numpy'``: ``'auto'`` becomes ``'mkl'`` where MKL loads."""
+    if trig not in TRIG_MODES:
+        raise ValueError(f"position trig must be one of {TRIG_MODES}, got {trig!r}")
+    if trig == "auto":
+        from ematch_jax._mkl import mkl_available
+
+        return "mkl" if mkl_available() else "numpy"
+    return trig
+
+
+def _axis_table(n: int, num_pos_feats: int, temperature: float, dtype, trig: str = "numpy") -> np.ndarray:
     """``(n, F)`` NumPy table of one axis, computed at trace time (shapes are static).
 
     The arguments ``(i + 1) / (n + 1e-6) * 2 pi / dim_t`` are formed with IEEE operations in
-    ``dtype`` in the release's order (float32 arithmetic matches PyTorch's bit for bit); ``dim_t``
-    and the sines and cosines are evaluated in float64 and rounded once to ``dtype``, i.e. correctly
-    rounded. PyTorch's float32 ``pow`` gives the same ``dim_t``; its float32 ``sin`` / ``cos`` (CPU)
-    differ from correctly rounded values by an ulp in about 4% of the entries, XLA's float32 ``sin``
-    in about a quarter, and the random-weight parity fixture amplifies such ulps to ~1e-5 px
+    ``dtype`` in the release's order (float32 arithmetic matches PyTorch's bit for bit); ``dim_t`` is
+    evaluated in float64 and rounded once to ``dtype`` (PyTorch's float32 ``pow`` is correctly
+    rounded here). The sines and cosines: float64 values rounded once (``trig='numpy'``), or, for
+    float32 with ``trig='mkl'``, MKL's ``vmsSin`` / ``vmsCos`` as PyTorch computes them. Correctly
+    rounded values differ from PyTorch's (CPU) by an ulp in about 4% of the entries, XLA's float32
+    ``sin`` in about a quarter, and the random-weight parity fixture amplifies such ulps to ~1e-5 px
     (``tests/test_parity.py``).
     """
     t = np.dtype(dtype).type
@@ -35,14 +55,21 @@ def _axis_table(n: int, num_pos_feats: int, temperature: float, dtype) -> np.nda
     # (8 of 64 frequencies differ by an ulp), so take it in float64 and round once.
     e = (t(2) * np.floor(i / t(2)) / t(num_pos_feats)).astype(dtype)
     dim_t = (np.float64(temperature) ** e.astype(np.float64)).astype(dtype)
-    pos = (embed[:, None] / dim_t).astype(dtype).astype(np.float64)
+    pos = (embed[:, None] / dim_t).astype(dtype)
+    if trig == "mkl" and np.dtype(dtype) == np.float32:
+        from ematch_jax._mkl import vml_sin_cos_f32
+
+        sin_even, cos_odd = vml_sin_cos_f32(pos[:, 0::2])[0], vml_sin_cos_f32(pos[:, 1::2])[1]
+    else:
+        pos = pos.astype(np.float64)
+        sin_even, cos_odd = np.sin(pos[:, 0::2]), np.cos(pos[:, 1::2])
     # stack((sin(even), cos(odd)), -1).flatten(): sin0, cos1, sin2, cos3, ...
-    table = np.stack([np.sin(pos[:, 0::2]), np.cos(pos[:, 1::2])], axis=-1).reshape(n, num_pos_feats)
+    table = np.stack([sin_even, cos_odd], axis=-1).reshape(n, num_pos_feats)
     return table.astype(dtype)
 
 
 def sine_position_encoding(h: int, w: int, num_pos_feats: int = 64, temperature: float = 10000,
-                           dtype=jnp.float32) -> jax.Array:
+                           dtype=jnp.float32, trig: str = "auto") -> jax.Array:
     """Sine position encoding of an ``h x w`` grid (a constant: computed with NumPy when traced).
 
     Args:
@@ -51,6 +78,8 @@ def sine_position_encoding(h: int, w: int, num_pos_feats: int = 64, temperature:
       temperature: ``T``.
       dtype: float32 (the release's) or float64 arithmetic; other dtypes are computed in float32
         and cast.
+      trig: ``'auto'`` / ``'mkl'`` / ``'numpy'``, how float32 sines and cosines are rounded (module
+        docstring); ``'mkl'`` raises ``ematch_jax._mkl.MKLUnavailableError`` where MKL does not load.
 
     Returns:
       ``(h, w, 2 * num_pos_feats)`` of ``dtype``: channels ``[0, F)`` encode the row,
@@ -59,15 +88,16 @@ def sine_position_encoding(h: int, w: int, num_pos_feats: int = 64, temperature:
     if num_pos_feats % 2:
         raise ValueError(f"sine_position_encoding: num_pos_feats must be even, got {num_pos_feats}")
     work = np.float64 if np.dtype(dtype) == np.float64 else np.float32
-    pos_y = jnp.asarray(_axis_table(h, num_pos_feats, temperature, work)).astype(dtype)   # (h, F)
-    pos_x = jnp.asarray(_axis_table(w, num_pos_feats, temperature, work)).astype(dtype)   # (w, F)
+    trig = resolve_trig(trig)
+    pos_y = jnp.asarray(_axis_table(h, num_pos_feats, temperature, work, trig)).astype(dtype)   # (h, F)
+    pos_x = jnp.asarray(_axis_table(w, num_pos_feats, temperature, work, trig)).astype(dtype)   # (w, F)
     pos_y = jnp.broadcast_to(pos_y[:, None, :], (h, w, num_pos_feats))
     pos_x = jnp.broadcast_to(pos_x[None, :, :], (h, w, num_pos_feats))
     return jnp.concatenate([pos_y, pos_x], axis=-1)
 
 
 def add_position(feature: jax.Array, splits: int = 1, temperature: float = 10000, *,
-                 encoding_dtype=jnp.float32) -> jax.Array:
+                 encoding_dtype=jnp.float32, trig: str = "auto") -> jax.Array:
     """Add the sine encoding to ``feature``, per window when ``splits > 1`` (the release's
     ``feature_add_position`` for one of its two features: it adds the same encoding to both).
 
@@ -79,6 +109,7 @@ def add_position(feature: jax.Array, splits: int = 1, temperature: float = 10000
       encoding_dtype: dtype the encoding is computed in before it is cast to ``feature.dtype``.
         The release computes it in float32 even when run in float64 (its ``cumsum`` pins
         float32), so float32 (the default) is what reproduces a float64 run of the release.
+      trig: how float32 sines and cosines are rounded (``sine_position_encoding``).
 
     Returns:
       ``(B, H, W, C)``, same dtype.
@@ -87,7 +118,7 @@ def add_position(feature: jax.Array, splits: int = 1, temperature: float = 10000
     if splits < 1 or h % splits or w % splits:
         raise ValueError(f"add_position: feature {h}x{w} is not divisible into {splits}x{splits} windows")
     pos = sine_position_encoding(h // splits, w // splits, num_pos_feats=c // 2,
-                                 temperature=temperature, dtype=encoding_dtype).astype(feature.dtype)
+                                 temperature=temperature, dtype=encoding_dtype, trig=trig).astype(feature.dtype)
     if splits > 1:
         pos = jnp.tile(pos, (splits, splits, 1))
     return feature + pos[None]

@@ -7,22 +7,25 @@ predictions, and its last one against the release's inference output (eval == la
 prediction is asserted on the tiny model in ``test_model.py``).
 
 Tolerances. float32: 1e-2 px (the release's own float32 run differs from its float64 run by up to
-3e-3 px). float64: 3e-5 px, not the 1e-5 first asked for. The release pins its position encoding to
-float32 even in float64 (``cumsum(dtype=float32)``), and this random-weight network amplifies one-ulp
-changes of those float32 tables a lot. Measured (CPU, 2026-12-15, with PyTorch 2.13 at hand outside
-the test suite): our tables now match PyTorch's ``temperature ** e`` bit for bit, but PyTorch's float32
-``sin``/``cos`` differ from correctly rounded values in about 4% of the entries; our float64 error is
-flow 1.4e-6 px (scale 0) / 1.7e-5 px (scale 1), disparity 3.3e-6 / 1.1e-5. Fed PyTorch's own tables
-(generated with torch, not shipped), the same code reaches 1.0e-6 px (flow) and 7.4e-7 px
-(disparity) at every prediction, so the excess is the tables' last bits, not a mismatch of the network.
+3e-3 px). float64: 1e-5 px. The release pins its position encoding to float32 even in float64
+(``cumsum(dtype=float32)``), and this random-weight network amplifies one-ulp changes of those float32
+tables a lot: with correctly rounded sines and cosines (``position_trig='numpy'``, 1 ulp off PyTorch's in
+~4% of the entries) the float64 error is flow 1.4e-6 px (scale 0) / 1.7e-5 px (scale 1), disparity
+3.3e-6 / 1.1e-5. PyTorch's CPU kernels compute them with MKL's vector math; ``position_trig='mkl'``
+calls the same library and reaches (CPU, 2026-12-15) flow 9.9e-7 px, disparity 7.4e-7 px (1e-12 px at
+the first prediction). MKL comes with the test extra on x86-64; without it the float64 test checks the
+correctly rounded tables at 3e-5 px, and fails under ``CI=true``.
 """
 from __future__ import annotations
+
+import os
 
 import numpy as np
 import pytest
 
 TOL_F32 = 1e-2
-TOL_F64 = 3e-5
+TOL_F64 = 1e-5          # with MKL's tables (the release's, bit for bit)
+TOL_F64_NUMPY = 3e-5    # with correctly rounded tables
 CASES = [("flow", "flow_v0", "flow_v1", "flow"), ("disparity", "disp_left", "disp_right", "disp")]
 
 
@@ -96,8 +99,16 @@ def test_parity_float32(official, parity_npz, task, a, b, key):
 def test_parity_float64(official, parity_npz, task, a, b, key):
     import jax
 
+    from ematch_jax._mkl import _load, mkl_available
+
     _, cfg, params = official
+    if mkl_available():
+        trig, tol = "mkl", TOL_F64
+    elif os.environ.get("CI", "").lower() == "true":
+        pytest.fail(f"float64 parity within {TOL_F64} px needs MKL (pip install mkl): {_load()[1]}")
+    else:
+        trig, tol = "numpy", TOL_F64_NUMPY
     with jax.enable_x64(True):
         params64 = jax.tree.map(lambda x: jax.numpy.asarray(x, jax.numpy.float64), params)
-        out = _run(cfg.replace(dtype="float64"), params64, parity_npz, a, b, task, x64=True)
-    _check(out, parity_npz, key, task, "_f64", TOL_F64)
+        out = _run(cfg.replace(dtype="float64", position_trig=trig), params64, parity_npz, a, b, task, x64=True)
+    _check(out, parity_npz, key, task, "_f64", tol)

@@ -30,7 +30,7 @@ def test_encoding_matches_loops():
         chex.assert_shape(pe, (3, 5, 16))
         chex.assert_type(pe, jnp.float64)
         np.testing.assert_allclose(pe, encoding_loops(3, 5, 8), atol=1e-12)
-    pe32 = jax.jit(lambda: sine_position_encoding(4, 6))()
+    pe32 = jax.jit(lambda: sine_position_encoding(4, 6, trig="numpy"))()
     chex.assert_shape(pe32, (4, 6, 128))
     chex.assert_type(pe32, jnp.float32)
     np.testing.assert_allclose(pe32, encoding_loops(4, 6, 64), atol=2e-6)
@@ -66,3 +66,40 @@ def test_add_position_windows(splits):
                                    atol=1e-12)
     with pytest.raises(ValueError, match="divisible"):
         add_position(jnp.zeros((1, 6, 6, 8)), 4)
+
+
+def test_trig_modes():
+    """'mkl' (PyTorch's CPU sines) and 'numpy' (correctly rounded) differ by at most one ulp; 'auto'
+    takes MKL where it loads; 'mkl' without MKL is a clear error."""
+    from ematch_jax import _mkl
+    from ematch_jax.position import resolve_trig
+
+    ref = np.asarray(sine_position_encoding(48, 64, trig="numpy"))
+    with pytest.raises(ValueError, match="trig must be one of"):
+        sine_position_encoding(4, 4, trig="torch")
+    if _mkl.mkl_available():
+        assert resolve_trig("auto") == "mkl"
+        mkl = np.asarray(sine_position_encoding(48, 64, trig="mkl"))
+        ulps = np.abs(mkl.view(np.int32).astype(np.int64) - ref.view(np.int32).astype(np.int64))
+        assert ulps.max() == 1 and 0.005 < (ulps > 0).mean() < 0.2, ((ulps > 0).mean(), ulps.max())
+        s, c = _mkl.vml_sin_cos_f32(np.float32([0.0, np.pi / 2, 1e-3]))
+        np.testing.assert_allclose(s, np.sin(np.float32([0.0, np.pi / 2, 1e-3])), rtol=1e-7)
+        np.testing.assert_allclose(c, np.cos(np.float32([0.0, np.pi / 2, 1e-3])), rtol=1e-7)
+    missing = (None, "no libmkl_rt found (pip install mkl, or set EMATCH_MKL_RT)")
+    real = _mkl._load
+    try:
+        _mkl._load = lambda: missing
+        assert resolve_trig("auto") == "numpy"
+        np.testing.assert_array_equal(np.asarray(sine_position_encoding(48, 64, trig="auto")), ref)
+        with pytest.raises(_mkl.MKLUnavailableError, match="pip install mkl"):
+            sine_position_encoding(4, 4, trig="mkl")
+    finally:
+        _mkl._load = real
+
+
+def test_config_position_trig():
+    from ematch_jax.model import get_config
+
+    assert get_config("tiny").position_trig == "auto"
+    with pytest.raises(ValueError, match="position_trig"):
+        get_config("tiny", position_trig="sleef")

@@ -53,7 +53,10 @@ class EMatchConfig:
       one loop body: faster compilation, smaller programs);
       ``precision``: ``None`` (the backend's default, TF32 on recent NVIDIA GPUs) or
       ``'highest'`` / ``'high'`` / ``'default'`` for every conv and matmul of the forward (use
-      ``'highest'`` to reproduce the release's float32 numbers on a GPU).
+      ``'highest'`` to reproduce the release's float32 numbers on a GPU);
+      ``position_trig``: how the float32 sine-position tables are rounded, ``'auto'`` (MKL's vector
+      math where it loads, as PyTorch on CPU: bit for bit the release's tables; else correctly
+      rounded), ``'mkl'`` or ``'numpy'`` (``ematch_jax.position``; one ulp apart in ~4% of the entries).
     """
 
     bins: int = 15
@@ -89,6 +92,7 @@ class EMatchConfig:
     remat: bool = False
     scan_unroll: bool = True
     precision: str | None = None
+    position_trig: str = "auto"
 
     def __post_init__(self):
         for name in ("trn_dims", "attn_splits", "match_radius", "motion_channels", "tasks"):
@@ -147,6 +151,10 @@ class EMatchConfig:
             bad(f"compat must be one of {COMPAT}, got {self.compat!r}")
         if self.precision not in (None, "default", "high", "highest"):
             bad(f"precision must be None, 'default', 'high' or 'highest', got {self.precision!r}")
+        from ematch_jax.position import TRIG_MODES
+
+        if self.position_trig not in TRIG_MODES:
+            bad(f"position_trig must be one of {TRIG_MODES}, got {self.position_trig!r}")
         if self.dtype not in DTYPES:
             bad(f"dtype must be one of {DTYPES}, got {self.dtype!r}")
         if self.bins < 1 or self.groups < 1 or (self.use_trn and self.bins % self.groups):

@@ -116,7 +116,8 @@ class EMatch(nnx.Module):
             if cfg.use_sca:
                 if cfg.use_position:
                     with _scope("position"):
-                        f0, f1 = add_position(f0, splits), add_position(f1, splits)
+                        f0 = add_position(f0, splits, trig=cfg.position_trig)
+                        f1 = add_position(f1, splits, trig=cfg.position_trig)
                 with _scope("attention"):
                     f0, f1 = self.transformer(f0, f1, splits=splits, remat=cfg.remat)
             f0a, f1a = f0.astype(acc), f1.astype(acc)
