@@ -225,3 +225,26 @@ def test_window_attention_is_local_and_shift_moves_it():
     assert changed[4:, 4:].all() and not changed[:4].any() and not changed[:, :4].any()
     full = attend(q, k, v2, splits=1, shift=False)
     assert (np.abs(np.asarray(full - attend(q, k, v, splits=1, shift=False))).max(axis=-1) > 1e-6).all()
+
+
+@pytest.mark.parametrize("ci,stride,bias", [(3, 2, False), (15, 1, True)])
+def test_conv_padded_inputs_equals_conv(ci, stride, bias):
+    """The TRN stem pads its 3 (or 15) input channels to 4 (16) for XLA:CPU's fast kernels: same values
+    and gradients as the plain convolution."""
+    from jax.test_util import check_grads
+
+    from ematch_jax.model.layers import conv, conv_padded_inputs
+
+    with jax.enable_x64(True):
+        layer = conv(ci, 5, 7, stride=stride, padding=3, bias=bias, dtype=jnp.float64, rngs=nnx.Rngs(0))
+        if bias:
+            layer.bias.value = jnp.linspace(-1.0, 1.0, 5)
+        x = jnp.asarray(np.random.default_rng(0).normal(size=(2, 9, 11, ci)))
+        out = conv_padded_inputs(layer, x)
+        chex.assert_shape(out, layer(x).shape)
+        np.testing.assert_allclose(out, layer(x), atol=1e-12)
+
+        graphdef, state = nnx.split(layer)
+        state = jax.tree.map(lambda a: jnp.asarray(a, jnp.float64), state)   # params are kept float32
+        check_grads(lambda x, s: conv_padded_inputs(nnx.merge(graphdef, s), x), (x, state), order=1,
+                    modes=("rev",))

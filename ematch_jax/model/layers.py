@@ -96,6 +96,34 @@ def conv(in_ch: int, out_ch: int, kernel: int, *, stride: int = 1, padding: int 
         bias_init=torch_default_bias_init(in_ch * kernel * kernel), rngs=rngs)
 
 
+def conv_padded_inputs(layer: nnx.Conv, x: jax.Array, multiple: int = 4) -> jax.Array:
+    """``layer(x)`` with the input channels (of ``x`` and of the kernel) zero-padded to a multiple
+    of ``multiple``: the same sums, in the same order, plus zeros.
+
+    XLA:CPU's YNNPACK convolutions are slow on 3 or 15 input channels: the TRN's 7x7 stride-2 stem
+    on ``(2, 480, 640, 3)`` takes 318 ms, and 23 ms with 4 channels (15 -> 16: 136 -> 52 ms).
+
+    Args:
+      layer: an ``nnx.Conv`` (NHWC, HWIO kernel), as made by :func:`conv`.
+      x: ``(B, H, W, layer.in_features)``.
+
+    Returns:
+      ``(B, H', W', layer.out_features)`` as ``layer(x)``.
+    """
+    pad = -x.shape[-1] % multiple
+    if pad == 0 or not isinstance(layer.padding, (tuple, list)):
+        return layer(x)
+    dtype = layer.dtype or x.dtype
+    kernel = jnp.pad(jnp.asarray(layer.kernel.value, dtype), ((0, 0), (0, 0), (0, pad), (0, 0)))
+    y = jax.lax.conv_general_dilated(
+        jnp.pad(x.astype(dtype), ((0, 0), (0, 0), (0, 0), (0, pad))), kernel,
+        window_strides=tuple(layer.strides), padding=tuple(tuple(p) for p in layer.padding),
+        dimension_numbers=("NHWC", "HWIO", "NHWC"), precision=layer.precision)
+    if layer.bias is not None and layer.bias.value is not None:
+        y = y + jnp.asarray(layer.bias.value, dtype)
+    return y
+
+
 def instance_norm(x: jax.Array, eps: float = 1e-5) -> jax.Array:
     """``nn.InstanceNorm2d`` without affine parameters: per sample and channel over H, W.
 

@@ -11,7 +11,8 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from ematch_jax.model.layers import ConvGRU, ResidualBlock, call_pure, conv, instance_norm, kaiming_fan_out_init
+from ematch_jax.model.layers import (ConvGRU, ResidualBlock, call_pure, conv, conv_padded_inputs, instance_norm,
+                                     kaiming_fan_out_init)
 
 
 def resize_half_pixel_x2(x: jax.Array, size: tuple[int, int]) -> jax.Array:
@@ -60,7 +61,7 @@ class TRNBackbone(nnx.Module):
         return cell(c if h is None else h[i], c)
 
     def step(self, x, hidden=None):
-        c0 = jax.nn.relu(instance_norm(self.conv1(x)))
+        c0 = jax.nn.relu(instance_norm(conv_padded_inputs(self.conv1, x)))
         h0 = self._gru(0, hidden, c0)
         c1 = self.resblock1(jnp.concatenate([c0, h0], axis=-1))
         h1 = self._gru(1, hidden, c1)
