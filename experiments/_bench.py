@@ -36,7 +36,8 @@ def profile_once(compiled, args, trace_dir: str, top: int = 15, hlo_text: str | 
     (``ematch_jax.model.ematch.STAGES``), split into forward and backward (``transpose(...)`` in the
     op name); ops outside every stage count as ``other``. Returns stage seconds, their shares and
     the ``top`` most expensive ops with their ``op_name``. Op time is summed over threads (parallel
-    ops overlap), so the total can exceed the wall time.
+    ops overlap), so the total can exceed the wall time. The compiled HLO is written to
+    ``trace_dir/compiled_hlo.txt``.
     """
     import collections
     import glob
@@ -48,7 +49,11 @@ def profile_once(compiled, args, trace_dir: str, top: int = 15, hlo_text: str | 
     from ematch_jax.model.ematch import STAGES
 
     names = {}
-    for line in (hlo_text if hlo_text is not None else compiled.as_text()).splitlines():
+    hlo_text = hlo_text if hlo_text is not None else compiled.as_text()
+    os.makedirs(trace_dir, exist_ok=True)
+    with open(os.path.join(trace_dir, "compiled_hlo.txt"), "w") as fh:  # to look ops of the trace up
+        fh.write(hlo_text)
+    for line in hlo_text.splitlines():
         m = re.match(r"\s*(?:ROOT )?%?([\w.\-]+) = .*op_name=\"([^\"]*)\"", line)
         if m:
             names[m.group(1)] = m.group(2)

@@ -248,3 +248,45 @@ def test_conv_padded_inputs_equals_conv(ci, stride, bias):
         state = jax.tree.map(lambda a: jnp.asarray(a, jnp.float64), state)   # params are kept float32
         check_grads(lambda x, s: conv_padded_inputs(nnx.merge(graphdef, s), x), (x, state), order=1,
                     modes=("rev",))
+
+
+@pytest.mark.parametrize("n,ci,co,k", [(2, 96, 48, 3), (1, 64, 64, 5)])
+def test_conv_gemm_weight_grad(n, ci, co, k):
+    """'same' convolutions with many channels take their CPU weight gradient from per-tap GEMMs: equal
+    to XLA's transpose and to finite differences (float64)."""
+    from jax.test_util import check_grads
+
+    from ematch_jax.model import layers
+
+    calls = []
+    real = layers.conv_weight_grad_taps
+    with jax.enable_x64(True):
+        rng = np.random.default_rng(0)
+        x = jnp.asarray(rng.normal(size=(n, 7, 10, ci)))
+        w = jnp.asarray(rng.normal(size=(k, k, ci, co)) / np.sqrt(k * k * ci))
+        dy = jnp.asarray(rng.normal(size=(n, 7, 10, co)))
+        dn = jax.lax.conv_dimension_numbers(x.shape, w.shape, ("NHWC", "HWIO", "NHWC"))
+        pad = ((k // 2, k // 2),) * 2
+
+        def ours(x, w):
+            return layers.conv_general_dilated(x, w, (1, 1), pad, dimension_numbers=dn)
+
+        def ref(x, w):
+            return jax.lax.conv_general_dilated(x, w, (1, 1), pad, dimension_numbers=dn)
+
+        try:
+            layers.conv_weight_grad_taps = lambda *a, **kw: calls.append(a[0].shape) or real(*a, **kw)
+            out, vjp = jax.vjp(ours, x, w)
+            gx, gw = vjp(dy)
+        finally:
+            layers.conv_weight_grad_taps = real
+        np.testing.assert_array_equal(out, ref(x, w))
+        assert calls == [x.shape]  # the GEMM path was taken
+        rx, rw = jax.vjp(ref, x, w)[1](dy)
+        chex.assert_trees_all_close((gx, gw), (rx, rw), atol=1e-10)
+        check_grads(ours, (x, w), order=1, modes=("rev",))
+        # strided, small or 'VALID' convolutions go to lax unchanged
+        small = jnp.zeros((1, 5, 5, 3))
+        assert layers.conv_general_dilated(small, jnp.ones((3, 3, 3, 4)), (2, 2), "VALID",
+                                           dimension_numbers=jax.lax.conv_dimension_numbers(
+                                               small.shape, (3, 3, 3, 4), ("NHWC", "HWIO", "NHWC"))).shape == (1, 2, 2, 4)

@@ -5,6 +5,7 @@ All tensors NHWC. Convolution kernels are HWIO (``nnx.Conv``), biases ``(O,)``.
 """
 from __future__ import annotations
 
+import functools
 import math
 
 import jax
@@ -81,6 +82,99 @@ def torch_default_bias_init(fan_in: int):
     return init
 
 
+# Weight gradients of 'same' stride-1 convolutions as one GEMM per kernel tap (CPU only, Ci * Co at
+# least this): XLA:CPU's own weight-gradient convolution runs at a third of its forward speed there.
+GEMM_WEIGHT_GRAD_MIN_CHANNELS = 4096
+
+
+def conv_weight_grad_taps(x: jax.Array, dy: jax.Array, kernel_hw: tuple, *, precision=None) -> jax.Array:
+    """Weight gradient of a stride-1 convolution with symmetric 'same' zero padding, one GEMM per tap.
+
+    ``dW[i, j] = sum_{n,h,w} xpad[n, h + i, w + j]^T dy[n, h, w]``. Rows of the padded input are
+    flattened with the output laid on the same "wide" grid (``W + kw - 1`` columns, the extra ones zero
+    in ``dy``), so each tap is ``x^T (Ci, N*U) @ shift(dy) (N*U, Co)`` with a contiguous shifted copy of
+    ``dy``: GEMMs in the layout XLA:CPU runs fastest. Sums in another order than the convolution's.
+
+    Args:
+      x: ``(N, H, W, Ci)``; dy: ``(N, H, W, Co)``; kernel_hw: odd ``(kh, kw)``.
+      precision: of the dots (``lax.Precision`` or None).
+
+    Returns:
+      ``(kh, kw, Ci, Co)`` in ``x.dtype``.
+    """
+    n, h, w, ci = x.shape
+    co = dy.shape[-1]
+    kh, kw = kernel_hw
+    ph, pw = kh // 2, kw // 2
+    wp, hp = w + 2 * pw, h + 2 * ph
+    u = hp * wp
+    acc = jnp.promote_types(x.dtype, jnp.float32)
+    xt = jnp.transpose(jnp.pad(x, ((0, 0), (ph, ph), (pw, pw), (0, 0))), (3, 0, 1, 2)).reshape(ci, n * u)
+    dyw = jnp.pad(dy.astype(x.dtype), ((0, 0), (0, 0), (0, 2 * pw), (0, 0))).reshape(n, h * wp, co)
+    maxoff = (kh - 1) * wp + (kw - 1)
+    buf = jnp.pad(dyw, ((0, 0), (maxoff, u - h * wp), (0, 0)))        # buf[:, t] = dyw[:, t - maxoff]
+    taps = []
+    for i in range(kh):
+        for j in range(kw):
+            start = maxoff - (i * wp + j)
+            shifted = buf[:, start:start + u].reshape(n * u, co)       # shifted[v] = dyw[v - off]
+            taps.append(jnp.dot(xt, shifted, precision=precision, preferred_element_type=acc))
+    return jnp.stack(taps).reshape(kh, kw, ci, co).astype(x.dtype)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
+def _conv_same_taps_grad(x, w, precision):
+    return _conv_same(x, w, precision)
+
+
+def _conv_same(x, w, precision):
+    kh, kw = w.shape[:2]
+    return jax.lax.conv_general_dilated(x, w, (1, 1), ((kh // 2, kh // 2), (kw // 2, kw // 2)),
+                                        dimension_numbers=("NHWC", "HWIO", "NHWC"), precision=precision)
+
+
+def _conv_same_fwd(x, w, precision):
+    return _conv_same(x, w, precision), (x, w)
+
+
+def _conv_same_bwd(precision, res, g):
+    x, w = res
+    dx = jax.vjp(lambda x_: _conv_same(x_, w, precision), x)[1](g)[0]
+    dw = conv_weight_grad_taps(x, g, w.shape[:2], precision=precision).astype(w.dtype)
+    return dx, dw
+
+
+_conv_same_taps_grad.defvjp(_conv_same_fwd, _conv_same_bwd)
+
+
+def conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=None, rhs_dilation=None,
+                         dimension_numbers=None, feature_group_count=1, precision=None, **kwargs):
+    """``lax.conv_general_dilated`` (the signature ``nnx.Conv`` calls) whose weight gradient, on CPU,
+    for stride-1 'same' NHWC convolutions with odd kernels and ``Ci * Co >= GEMM_WEIGHT_GRAD_MIN_CHANNELS``,
+    comes from :func:`conv_weight_grad_taps`. Same forward values; everything else goes to lax.
+
+    Measured (2 cores, float32): 3x3 384 -> 128 at 72x96: weight gradient 129 -> 70 ms; 256 -> 192:
+    150 -> 66 ms; 96 -> 48 at 2x72x96: 54 -> 16 ms. Smaller channel counts gain nothing.
+    """
+    kh, kw, ci, co = (rhs.shape if rhs.ndim == 4 else (0, 0, 0, 0))
+    nhwc = rhs.ndim == 4 and dimension_numbers == jax.lax.conv_dimension_numbers(
+        lhs.shape, rhs.shape, ("NHWC", "HWIO", "NHWC"))
+    eligible = (
+        nhwc and not kwargs.get("preferred_element_type") and kwargs.get("out_sharding") is None
+        and tuple(window_strides) == (1, 1) and feature_group_count == 1
+        and tuple(lhs_dilation or (1, 1)) == (1, 1) and tuple(rhs_dilation or (1, 1)) == (1, 1)
+        and kh % 2 == 1 and kw % 2 == 1 and kh * kw > 1 and ci * co >= GEMM_WEIGHT_GRAD_MIN_CHANNELS
+        and not isinstance(padding, str)
+        and tuple(tuple(p) for p in padding) == ((kh // 2, kh // 2), (kw // 2, kw // 2))
+        and jax.default_backend() == "cpu")
+    if eligible:
+        return _conv_same_taps_grad(lhs, rhs, precision)
+    return jax.lax.conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=lhs_dilation,
+                                        rhs_dilation=rhs_dilation, dimension_numbers=dimension_numbers,
+                                        feature_group_count=feature_group_count, precision=precision,
+                                        **kwargs)
+
+
 def conv(in_ch: int, out_ch: int, kernel: int, *, stride: int = 1, padding: int | None = None,
          bias: bool = True, dtype=jnp.float32, kernel_init=None, rngs: nnx.Rngs) -> nnx.Conv:
     """A 2-D convolution as PyTorch's ``nn.Conv2d(in_ch, out_ch, kernel, stride, padding)``.
@@ -93,7 +187,8 @@ def conv(in_ch: int, out_ch: int, kernel: int, *, stride: int = 1, padding: int 
         in_ch, out_ch, (kernel, kernel), strides=(stride, stride), padding=((p, p), (p, p)),
         use_bias=bias, dtype=dtype, param_dtype=jnp.float32,
         kernel_init=kernel_init or torch_default_kernel_init(),
-        bias_init=torch_default_bias_init(in_ch * kernel * kernel), rngs=rngs)
+        bias_init=torch_default_bias_init(in_ch * kernel * kernel),
+        conv_general_dilated=conv_general_dilated, rngs=rngs)
 
 
 def conv_padded_inputs(layer: nnx.Conv, x: jax.Array, multiple: int = 4) -> jax.Array:
