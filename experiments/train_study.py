@@ -1,7 +1,15 @@
 """Evidence that training works: single-task, unified and cross-task tiny models on synthetic data.
 
-    python experiments/train_study.py --out runs/train_study                # ~5-10 min on 2 CPU cores
-    python experiments/train_study.py --out /tmp/ts --steps 20 --val-every 10   # smoke run
+    nice -n 19 python experiments/train_study.py --out runs/train_study     # ~50 min on 2 busy CPU cores
+    python experiments/train_study.py --out /tmp/ts --steps 4 --val-every 2     # smoke run
+
+Data and training settings are the demo's (``ematch_jax.commands.demo``): its synthetic set (the
+defaults of ``ematch-jax demo``: 5 sequences of 192x256, one held out; or ``--data DIR``), cached
+as voxels, and its settings on top of the ``tiny`` recipe (:data:`~ematch_jax.commands.demo.TRAIN_SETTINGS`:
+crops of the full sensor width, :func:`~ematch_jax.commands.demo.train_crop`, batch 2, lr 8e-4).
+Full-width crops matter for disparity: the global 1-D matcher's softmax runs over the whole row, so a
+model trained on half-width crops overestimates disparity on the full frames it is validated on.
+``--set key=value`` overrides any training setting for every run.
 
 Runs (equal budgets: every run makes ``--steps`` updates per trained task):
 
@@ -13,8 +21,9 @@ Runs (equal budgets: every run makes ``--steps`` updates per trained task):
 Each run validates every ``--val-every`` steps on the held-out synthetic sequences (pooled EPE / MAE,
 ``ematch_jax.metrics``). Writes ``results.json``, ``results.md`` (final and first-validation numbers,
 and whether unified >= single and cross-task init converges faster) and ``curves.png`` (training loss
-and validation curves). Zero-flow / zero-disparity errors of the same validation set are given as
-a reference floor.
+and validation curves). The same validation samples give the trivial baselines: zero flow, zero
+disparity and the best constant disparity (the median of the evaluated pixels' ground truth, the
+constant with the least MAE there). Rerunning with the same ``--out`` resumes: finished runs are kept.
 """
 from __future__ import annotations
 
@@ -29,70 +38,134 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 RUNS = ("flow", "disparity", "unified", "cross-flow", "cross-disparity")
 
 
-def _val_curve(workdir: Path, task: str) -> list[tuple[int, float]]:
+RETRIES = 3
+
+
+def _curve(workdir: Path, kind: str, key: str) -> list[tuple[int, float]]:
+    """``[(step, value)]`` of ``key`` in the ``kind`` records of ``workdir``'s metrics, one per step: a
+    resumed run logs the steps after its checkpoint again, and the later record is kept."""
     from ematch_jax.train.logging import read_metrics
 
-    key = f"{task}/{'EPE' if task == 'flow' else 'MAE'}"
-    return [(r["step"], r[key]) for r in read_metrics(workdir) if r["kind"] == "val" and isinstance(r.get(key), float)]
+    by_step = {r["step"]: r[key] for r in read_metrics(workdir) if r["kind"] == kind and isinstance(r.get(key), float)}
+    return sorted(by_step.items())
+
+
+def _val_curve(workdir: Path, task: str) -> list[tuple[int, float]]:
+    return _curve(workdir, "val", f"{task}/{'EPE' if task == 'flow' else 'MAE'}")
 
 
 def _train_curve(workdir: Path, task: str) -> list[tuple[int, float]]:
-    from ematch_jax.train.logging import read_metrics
-
-    key = f"{task}/loss"
-    return [(r["step"], r[key]) for r in read_metrics(workdir) if r["kind"] == "train" and isinstance(r.get(key), float)]
+    return _curve(workdir, "train", f"{task}/loss")
 
 
-def zero_baselines(data: Path, max_samples: int | None) -> dict:
-    import numpy as np
+def train_resuming(cfg, retries: int = RETRIES) -> tuple[dict, int]:
+    """``(train(cfg) summary, retries used)``. An Orbax async save whose signal wait outlasts its
+    timeout (300 s: a process stopped or starved for minutes) raises ``TimeoutError`` at the next save;
+    the run is then resumed from its last complete checkpoint, which gives the same parameters as an
+    uninterrupted run (``tests/test_resume.py``)."""
+    from ematch_jax.train.trainer import train
 
+    for attempt in range(retries + 1):
+        try:
+            return train(cfg), attempt
+        except TimeoutError as e:
+            if attempt == retries:
+                raise
+            print(f"{cfg.workdir}: checkpoint save timed out ({e}); resuming from the last checkpoint "
+                  f"(retry {attempt + 1} of {retries})", file=sys.stderr)
+    raise AssertionError("unreachable")
+
+
+def baselines(data: Path, cache_dir: str | None, max_samples: int | None) -> dict:
+    """Trivial predictors scored on the samples the runs validate on (the first ``max_samples`` of the
+    ``val`` split): ``{"flow": {"zero": EPE}, "disparity": {"zero": MAE, "best constant": MAE,
+    "best constant px": the constant}}`` (pooled, px)."""
     from ematch_jax.data.dsec import DSECDisparity, DSECFlow
-    from ematch_jax.evaluation import evaluate
+    from ematch_jax.evaluation import (best_constant_disparity, constant_disparity_predictor, evaluate,
+                                       zero_flow_predictor)
 
-    out = {}
-    for task, cls, key in (("flow", DSECFlow, "EPE"), ("disparity", DSECDisparity, "MAE")):
-        ds = cls(data, "val")
-        zero = (lambda v0, v1: np.zeros(v0.shape[:3] + (2,), np.float32)) if task == "flow" else (
-            lambda v0, v1: np.zeros(v0.shape[:3], np.float32))
-        out[task] = evaluate(zero, ds, task, max_samples=max_samples, progress=False)["overall"]["pooled"][key]
-    return out
+    def score(predict, ds, task):
+        key = "EPE" if task == "flow" else "MAE"
+        return evaluate(predict, ds, task, max_samples=max_samples, progress=False)["overall"]["pooled"][key]
+
+    flow = DSECFlow(data, "val", cache_dir=cache_dir)
+    disp = DSECDisparity(data, "val", cache_dir=cache_dir)
+    constant = best_constant_disparity(disp, max_samples=max_samples)
+    return {
+        "flow": {"zero": score(zero_flow_predictor(), flow, "flow")},
+        "disparity": {"zero": score(constant_disparity_predictor(0.0), disp, "disparity"),
+                      "best constant": score(constant_disparity_predictor(constant), disp, "disparity"),
+                      "best constant px": constant},
+    }
+
+
+def demo_data_defaults() -> dict:
+    """The demo's synthetic-data defaults (``sequences``, ``height``, ``width``, ``duration_s``, ``seed``),
+    read from ``ematch-jax demo``'s own argument parser."""
+    from ematch_jax.commands import demo
+
+    p = argparse.ArgumentParser(add_help=False)
+    demo.add_arguments(p)
+    d = vars(p.parse_args([]))
+    return {k: d[k] for k in ("sequences", "height", "width", "duration_s", "seed")}
+
+
+def training_settings(data: Path, overrides: list[str]) -> list[str]:
+    """The demo's ``--set`` items for ``data``'s sensor size (full-width crop, batch, lr), then ``overrides``."""
+    from ematch_jax.commands.demo import TRAIN_SETTINGS, train_crop
+    from ematch_jax.data.dsec import DSECFlow
+
+    height, width = DSECFlow(data, "train").frame_size()
+    crop = train_crop(height, width)
+    return [s.format(crop=crop) for s in TRAIN_SETTINGS] + list(overrides)
+
+
+def prepare_data(out: Path, data_arg: str | None) -> tuple[Path, Path]:
+    """``(data, cache)``: ``data_arg`` or the demo's synthetic set written into ``out/data``; the voxel
+    cache of its train and val splits, both tasks, in ``out/cache`` (built once, then reused)."""
+    from ematch_jax.data.cache import build_cache
+    from ematch_jax.data.dsec import DSECDisparity, DSECFlow
+
+    data = Path(data_arg) if data_arg else out / "data"
+    if not data_arg and not (data / "ematch_splits.json").exists():
+        from ematch_jax.data.synth import write_dataset
+
+        write_dataset(data, **demo_data_defaults(), test_sequences=0)
+    cache = out / "cache"
+    for cls in (DSECFlow, DSECDisparity):
+        for split in ("train", "val"):
+            build_cache(cls(data, split), cache, progress=False, log=lambda *a, **k: None)
+    return data, cache
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", required=True, help="output folder (runs, table, plot)")
-    ap.add_argument("--data", default=None, help="DSEC-format data (default: synthesise into OUT/data)")
-    ap.add_argument("--sequences", type=int, default=5, help="synthetic sequences when synthesising")
-    ap.add_argument("--height", type=int, default=96)
-    ap.add_argument("--width", type=int, default=128)
-    ap.add_argument("--steps", type=int, default=150, help="updates per task and run")
-    ap.add_argument("--batch-size", type=int, default=2)
-    ap.add_argument("--crop", default="64x96")
-    ap.add_argument("--val-every", type=int, default=25)
-    ap.add_argument("--val-max-samples", type=int, default=16)
-    ap.add_argument("--lr", type=float, default=4e-4)
+    ap.add_argument("--out", required=True, help="output folder (data, cache, runs, table, plot)")
+    ap.add_argument("--data", default=None, help="DSEC-format data (default: the demo's synthetic set, written "
+                                                 "into OUT/data)")
+    ap.add_argument("--steps", type=int, default=250, help="updates per task and run (default 250)")
+    ap.add_argument("--val-every", type=int, default=25, help="validation interval in steps (default 25)")
+    ap.add_argument("--val-max-samples", type=int, default=32,
+                    help="validation samples per task (the tiny recipe's 32; the baselines use the same)")
     ap.add_argument("--runs", default=",".join(RUNS), help=f"subset of {','.join(RUNS)}")
-    ap.add_argument("--set", dest="overrides", action="append", default=[], help="extra training overrides")
+    ap.add_argument("--set", dest="overrides", action="append", default=[],
+                    help="training overrides on top of the demo's settings (repeatable)")
     args = ap.parse_args(argv)
 
     from ematch_jax.train.recipes import apply_overrides, get_recipe
-    from ematch_jax.train.trainer import train
 
+    t_all = time.perf_counter()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    data = Path(args.data) if args.data else out / "data"
-    if not args.data and not (data / "ematch_splits.json").exists():
-        from ematch_jax.data.synth import write_dataset
-
-        write_dataset(data, sequences=args.sequences, seed=0, height=args.height, width=args.width,
-                      duration_s=2.0, test_sequences=0)
+    data, cache = prepare_data(out, args.data)
+    t_data = time.perf_counter() - t_all
     runs = [r for r in args.runs.split(",") if r]
-    base = dict(data=str(data), steps=args.steps, batch_size=args.batch_size, lr=args.lr, val_every=args.val_every,
-                val_max_samples=args.val_max_samples, ckpt_every=max(args.steps, 1), log_every=max(1, args.steps // 30),
-                progress=False)
-    common = ["crop=" + args.crop, *args.overrides]
+    base = dict(data=str(data), cache_dir=str(cache), steps=args.steps, val_every=args.val_every,
+                val_max_samples=args.val_max_samples, ckpt_every=args.val_every if args.val_every > 0 else max(args.steps, 1),
+                log_every=max(1, args.steps // 30), progress=False)
+    settings = training_settings(data, args.overrides)
     results: dict = {}
-    t_all = time.perf_counter()
+    cfg = None
     for name in runs:
         mode = {"cross-flow": "flow", "cross-disparity": "disparity"}.get(name, name)
         kw = dict(base, mode=mode, workdir=str(out / name))
@@ -102,9 +175,9 @@ def main(argv=None) -> int:
                 print(f"skip {name}: {src} missing (run the single-task runs first)", file=sys.stderr)
                 continue
             kw["init_from"] = str(src)
-        cfg = apply_overrides(get_recipe("tiny", **kw), common)
+        cfg = apply_overrides(get_recipe("tiny", **kw), settings)
         t = time.perf_counter()
-        summary = train(cfg)
+        summary, retried = train_resuming(cfg)
         wd = Path(cfg.workdir)
         results[name] = {
             "mode": mode,
@@ -113,9 +186,10 @@ def main(argv=None) -> int:
             "train_loss": {task: _train_curve(wd, task) for task in cfg.tasks},
             "final": {task: (_val_curve(wd, task)[-1][1] if _val_curve(wd, task) else None) for task in cfg.tasks},
             "init_from": summary.get("init_from"),
+            "resumed_after_timeouts": retried,
         }
         print(f"{name}: {results[name]['final']} in {results[name]['seconds']:.0f} s", file=sys.stderr)
-    zero = zero_baselines(data, args.val_max_samples)
+    trivial = baselines(data, str(cache), args.val_max_samples)
 
     # ---- verdicts
     def final(run, task):
@@ -133,32 +207,39 @@ def main(argv=None) -> int:
     for task in ("flow", "disparity"):
         s, u, c = final(task, task), final("unified", task), final(f"cross-{task}", task)
         verdict[task] = {
-            "single": s, "unified": u, "cross": c, "zero": zero[task],
+            "single": s, "unified": u, "cross": c, "zero": trivial[task]["zero"],
+            "best_constant": trivial[task].get("best constant"),
             "unified_at_least_as_good": (u <= s) if None not in (u, s) else None,
             "cross_first_val": first(f"cross-{task}", task), "single_first_val": first(task, task),
             "cross_mean_val": auc(f"cross-{task}", task), "single_mean_val": auc(task, task),
         }
         cf, sf = verdict[task]["cross_mean_val"], verdict[task]["single_mean_val"]
         verdict[task]["cross_converges_faster"] = (cf < sf) if None not in (cf, sf) else None
-    doc = {"settings": vars(args), "data": str(data), "results": results, "verdict": verdict,
-           "seconds": time.perf_counter() - t_all}
+    doc = {"settings": vars(args), "train_settings": settings, "data": str(data), "baselines": trivial,
+           "results": results, "verdict": verdict, "seconds_data": t_data, "seconds": time.perf_counter() - t_all}
     (out / "results.json").write_text(json.dumps(doc, indent=2))
 
-    lines = [f"# Training study (tiny model, synthetic data, {args.steps} updates per task, crop {args.crop}, "
-             f"batch {args.batch_size})", "",
-             "Validation on the held-out synthetic sequences, pooled (flow EPE / disparity MAE, px; lower is better).", "",
-             "| task | zero | single | unified | cross-task init | single, first val | cross, first val | single, mean of val | cross, mean of val |",
-             "|---|---|---|---|---|---|---|---|---|"]
+    lines = [f"# Training study (tiny model, {data}, {args.steps} updates per task; "
+             f"settings {', '.join(settings)})", "",
+             f"Validation on the first {args.val_max_samples} samples of the held-out sequences, pooled (flow EPE / "
+             f"disparity MAE, px; lower is better). Best constant disparity: "
+             f"{trivial['disparity']['best constant px']:.3f} px (median of those pixels' ground truth).", "",
+             "| task | zero | best constant | single | unified | cross-task init | single, first val | "
+             "unified, first val | cross, first val | single, mean of val | cross, mean of val |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
 
     def f(x):
         return "-" if x is None else f"{x:.3f}"
 
     for task, v in verdict.items():
-        lines.append(f"| {task} | {f(v['zero'])} | {f(v['single'])} | {f(v['unified'])} | {f(v['cross'])} | "
-                     f"{f(v['single_first_val'])} | {f(v['cross_first_val'])} | {f(v['single_mean_val'])} | {f(v['cross_mean_val'])} |")
+        lines.append(f"| {task} | {f(v['zero'])} | {f(v['best_constant'])} | {f(v['single'])} | {f(v['unified'])} | "
+                     f"{f(v['cross'])} | {f(v['single_first_val'])} | {f(first('unified', task))} | "
+                     f"{f(v['cross_first_val'])} | {f(v['single_mean_val'])} | {f(v['cross_mean_val'])} |")
     lines += ["", *[f"- {task}: unified >= single: {v['unified_at_least_as_good']}; cross-task init converges faster "
                     f"(lower mean validation error over the run): {v['cross_converges_faster']}" for task, v in verdict.items()],
-              "", f"Total {doc['seconds']:.0f} s."]
+              "", "| run | wall s | s per step |", "|---|---|---|",
+              *[f"| {name} | {r['seconds']:.0f} | {r['seconds'] / max(args.steps, 1):.2f} |" for name, r in results.items()],
+              "", f"Total {doc['seconds']:.0f} s (data and voxel cache {t_data:.0f} s)."]
     (out / "results.md").write_text("\n".join(lines) + "\n")
 
     import matplotlib
@@ -175,7 +256,9 @@ def main(argv=None) -> int:
             if task in r["val"] and r["val"][task]:
                 xs, ys = zip(*r["val"][task])
                 axes[1, col].plot(xs, ys, marker="o", label=name)
-        axes[1, col].axhline(zero[task], color="grey", ls="--", label="zero prediction")
+        axes[1, col].axhline(trivial[task]["zero"], color="grey", ls="--", label="zero prediction")
+        if "best constant" in trivial[task]:
+            axes[1, col].axhline(trivial[task]["best constant"], color="grey", ls=":", label="best constant")
         axes[0, col].set_title(f"{task}: training loss")
         axes[1, col].set_title(f"{task}: validation {'EPE' if task == 'flow' else 'MAE'} (px)")
         for ax in axes[:, col]:
