@@ -35,7 +35,7 @@ def _candidates() -> list[str]:
     if env:
         return [env]
     names = ("libmkl_rt.so*", "libmkl_rt*.dylib", "mkl_rt*.dll")
-    dirs = [os.path.join(p, sub) for p in dict.fromkeys((sys.prefix, sys.base_prefix, site.USER_BASE))
+    dirs = [os.path.join(p, sub) for p in dict.fromkeys((sys.prefix, sys.base_prefix, getattr(site, "USER_BASE", None))) if p
             for sub in ("lib", "Library/bin", "bin")]
     dirs += [d for d in os.environ.get("LD_LIBRARY_PATH", "").split(os.pathsep) if d]
     found = [f for d in dirs for n in names for f in sorted(glob.glob(os.path.join(d, n)))]
