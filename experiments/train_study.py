@@ -1,6 +1,6 @@
 """Evidence that training works: single-task, unified and cross-task tiny models on synthetic data.
 
-    nice -n 19 python experiments/train_study.py --out runs/train_study     # ~50 min on 2 busy CPU cores
+    nice -n 19 python experiments/train_study.py --out runs/train_study     # 44 min on 2 shared CPU cores
     python experiments/train_study.py --out /tmp/ts --steps 4 --val-every 2     # smoke run
 
 Data and training settings are the demo's (``ematch_jax.commands.demo``): its synthetic set (the
