@@ -238,7 +238,7 @@ def test_conv_padded_inputs_equals_conv(ci, stride, bias):
     with jax.enable_x64(True):
         layer = conv(ci, 5, 7, stride=stride, padding=3, bias=bias, dtype=jnp.float64, rngs=nnx.Rngs(0))
         if bias:
-            layer.bias.value = jnp.linspace(-1.0, 1.0, 5)
+            layer.bias[...] = jnp.linspace(-1.0, 1.0, 5)
         x = jnp.asarray(np.random.default_rng(0).normal(size=(2, 9, 11, ci)))
         out = conv_padded_inputs(layer, x)
         chex.assert_shape(out, layer(x).shape)

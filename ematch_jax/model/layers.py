@@ -209,13 +209,13 @@ def conv_padded_inputs(layer: nnx.Conv, x: jax.Array, multiple: int = 4) -> jax.
     if pad == 0 or not isinstance(layer.padding, (tuple, list)):
         return layer(x)
     dtype = layer.dtype or x.dtype
-    kernel = jnp.pad(jnp.asarray(layer.kernel.value, dtype), ((0, 0), (0, 0), (0, pad), (0, 0)))
+    kernel = jnp.pad(jnp.asarray(layer.kernel[...], dtype), ((0, 0), (0, 0), (0, pad), (0, 0)))
     y = jax.lax.conv_general_dilated(
         jnp.pad(x.astype(dtype), ((0, 0), (0, 0), (0, 0), (0, pad))), kernel,
         window_strides=tuple(layer.strides), padding=tuple(tuple(p) for p in layer.padding),
         dimension_numbers=("NHWC", "HWIO", "NHWC"), precision=layer.precision)
-    if layer.bias is not None and layer.bias.value is not None:
-        y = y + jnp.asarray(layer.bias.value, dtype)
+    if layer.use_bias:
+        y = y + jnp.asarray(layer.bias[...], dtype)
     return y
 
 
