@@ -227,6 +227,29 @@ def test_window_attention_is_local_and_shift_moves_it():
     assert (np.abs(np.asarray(full - attend(q, k, v, splits=1, shift=False))).max(axis=-1) > 1e-6).all()
 
 
+@pytest.mark.parametrize("n_q,rows", [(24, 8), (23, 5)])
+def test_full_attention_query_chunks(n_q, rows):
+    """Global attention computed in query chunks (CPU default) gives the one-pass values, also when
+    the rows do not divide the queries (padded chunk), and its gradients (float64)."""
+    from jax.test_util import check_grads
+
+    from ematch_jax.model.attention import full_attention
+
+    with jax.enable_x64(True):
+        rng = np.random.default_rng(2)
+        q = jnp.asarray(rng.normal(size=(2, n_q, 4)))
+        k, v = (jnp.asarray(rng.normal(size=(2, 17, 4))) for _ in range(2))
+        ref = full_attention(q, k, v, chunk_rows=None)
+        out = full_attention(q, k, v, chunk_rows=rows)
+        chex.assert_shape(out, (2, n_q, 4))
+        np.testing.assert_allclose(out, ref, rtol=0, atol=1e-14)
+        check_grads(lambda a, b, c: full_attention(a, b, c, chunk_rows=rows), (q, k, v), order=1,
+                    modes=("rev",), eps=1e-6)
+    q32, k32, v32 = (jnp.asarray(x, jnp.float32) for x in (q, k, v))
+    np.testing.assert_array_equal(full_attention(q32, k32, v32, chunk_rows=rows),
+                                  full_attention(q32, k32, v32, chunk_rows=None))
+
+
 @pytest.mark.parametrize("ci,stride,bias", [(3, 2, False), (15, 1, True)])
 def test_conv_padded_inputs_equals_conv(ci, stride, bias):
     """The TRN stem pads its 3 (or 15) input channels to 4 (16) for XLA:CPU's fast kernels: same values

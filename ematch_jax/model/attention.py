@@ -16,11 +16,41 @@ from flax import nnx
 from ematch_jax.model.layers import call_pure, xavier_init
 
 
-def full_attention(q: jax.Array, k: jax.Array, v: jax.Array) -> jax.Array:
-    """Single-head softmax attention: ``q, k, v (B, L, C)`` -> ``(B, L, C)``, scale ``1/sqrt(C)``."""
+#: Query rows per chunk of :func:`full_attention` on CPU (``None`` or 0: never chunk). Both views'
+#: rows of one chunk share its pass; the ``(B, rows, L)`` score block stays in the 2-core machine's
+#: L2/L3 instead of the whole ``(B, L, L)`` matrix going through memory: at 1/8 of 480x640
+#: (L = 4800, C = 128) a layer takes 175 ms instead of 265-285 ms, bit for bit the same numbers.
+QUERY_CHUNK_ROWS = 320
+
+
+def _attention_rows(q, k, v):
     scores = jnp.einsum("blc,bmc->blm", q, k) / math.sqrt(q.shape[-1])
     attn = jax.nn.softmax(scores.astype(jnp.promote_types(scores.dtype, jnp.float32)), axis=-1)
     return jnp.einsum("blm,bmc->blc", attn.astype(v.dtype), v)
+
+
+def full_attention(q: jax.Array, k: jax.Array, v: jax.Array, *, chunk_rows: int | None = -1) -> jax.Array:
+    """Single-head softmax attention: ``q (B, L, C)``, ``k, v (B, M, C)`` -> ``(B, L, C)``, scale
+    ``1/sqrt(C)``.
+
+    ``chunk_rows``: compute the queries in chunks of about this many rows with ``lax.map`` (each
+    row's arithmetic is unchanged, so the values are identical; the backward pass runs chunk by
+    chunk too). ``-1`` (default): :data:`QUERY_CHUNK_ROWS` on CPU, one pass elsewhere (GPUs and
+    TPUs run the whole matrix in one kernel); ``None`` or 0: one pass.
+    """
+    if chunk_rows == -1:
+        chunk_rows = QUERY_CHUNK_ROWS if jax.default_backend() == "cpu" else None
+    b, n_q, c = q.shape
+    if not chunk_rows or n_q < 2 * chunk_rows:
+        return _attention_rows(q, k, v)
+    chunks = -(-n_q // chunk_rows)
+    rows = -(-n_q // chunks)
+    pad = chunks * rows - n_q  # padded query rows attend like any other and are dropped
+    qc = jnp.pad(q, ((0, 0), (0, pad), (0, 0))) if pad else q
+    qc = qc.reshape(b, chunks, rows, c).transpose(1, 0, 2, 3)
+    out = jax.lax.map(lambda qi: _attention_rows(qi, k, v), qc)  # (chunks, B, rows, C)
+    out = out.transpose(1, 0, 2, 3).reshape(b, chunks * rows, v.shape[-1])
+    return out[:, :n_q] if pad else out
 
 
 def split_windows(x: jax.Array, splits: int) -> jax.Array:
