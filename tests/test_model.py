@@ -250,6 +250,30 @@ def test_full_attention_query_chunks(n_q, rows):
                                   full_attention(q32, k32, v32, chunk_rows=None))
 
 
+def test_conv_shared_input_equals_separate_convs():
+    """The ConvGRU runs its z and r convs as one wider convolution: the same values and gradients
+    as the two layers, and a clear error for layers of different geometry."""
+    from jax.test_util import check_grads
+
+    from ematch_jax.model.layers import conv, conv_shared_input
+
+    with jax.enable_x64(True):
+        a = conv(6, 3, 3, dtype=jnp.float64, rngs=nnx.Rngs(0))
+        b = conv(6, 5, 3, dtype=jnp.float64, rngs=nnx.Rngs(1))
+        b.bias[...] = jnp.linspace(-1.0, 1.0, 5)
+        x = jnp.asarray(np.random.default_rng(3).normal(size=(2, 7, 9, 6)))
+        ya, yb = conv_shared_input((a, b), x)
+        chex.assert_shape((ya, yb), [(2, 7, 9, 3), (2, 7, 9, 5)])
+        np.testing.assert_allclose(ya, a(x), atol=1e-12)
+        np.testing.assert_allclose(yb, b(x), atol=1e-12)
+        graphdef, state = nnx.split((a, b))
+        state = jax.tree.map(lambda t: jnp.asarray(t, jnp.float64), state)
+        check_grads(lambda x, s: sum(jnp.sum(jnp.sin(y)) for y in conv_shared_input(nnx.merge(graphdef, s), x)),
+                    (x, state), order=1, modes=("rev",))
+    with pytest.raises(ValueError, match="same geometry"):
+        conv_shared_input((conv(6, 3, 3, rngs=nnx.Rngs(0)), conv(6, 3, 1, rngs=nnx.Rngs(0))), x)
+
+
 @pytest.mark.parametrize("ci,stride,bias", [(3, 2, False), (15, 1, True)])
 def test_conv_padded_inputs_equals_conv(ci, stride, bias):
     """The TRN stem pads its 3 (or 15) input channels to 4 (16) for XLA:CPU's fast kernels: same values

@@ -219,6 +219,40 @@ def conv_padded_inputs(layer: nnx.Conv, x: jax.Array, multiple: int = 4) -> jax.
     return y
 
 
+def conv_shared_input(layers, x: jax.Array) -> list:
+    """``[layer(x) for layer in layers]`` as one convolution with the kernels (and biases)
+    concatenated along the output channels; the layers must share kernel size, strides, padding,
+    input width, ``use_bias``, dtype and precision.
+
+    Each output channel is the same sum as in its own convolution (values equal up to the
+    kernel's summation order). XLA:CPU runs the wider convolution faster: the TRN's ConvGRU ``z``
+    and ``r`` convs (2x240x320, 48 -> 2x24) take 49 ms instead of 66 ms, (2x120x160, 96 -> 2x48)
+    39 instead of 50 ms.
+    """
+    first = layers[0]
+    for other in layers[1:]:
+        same = (other.kernel_size == first.kernel_size and other.strides == first.strides
+                and other.padding == first.padding and other.in_features == first.in_features
+                and other.use_bias == first.use_bias and other.dtype == first.dtype
+                and other.precision == first.precision)
+        if not same:
+            raise ValueError("conv_shared_input needs convolutions of the same geometry")
+    dtype = first.dtype or x.dtype
+    kernel = jnp.concatenate([jnp.asarray(layer.kernel[...], dtype) for layer in layers], axis=-1)
+    padding = first.padding
+    if not isinstance(padding, str):
+        padding = tuple(tuple(p) for p in padding)
+    x = x.astype(dtype)
+    y = conv_general_dilated(
+        x, kernel, tuple(first.strides), padding,
+        dimension_numbers=jax.lax.conv_dimension_numbers(x.shape, kernel.shape, ("NHWC", "HWIO", "NHWC")),
+        precision=first.precision)
+    if first.use_bias:
+        y = y + jnp.concatenate([jnp.asarray(layer.bias[...], dtype) for layer in layers])
+    splits = np.cumsum([layer.out_features for layer in layers])[:-1]
+    return jnp.split(y, splits, axis=-1)
+
+
 def instance_norm(x: jax.Array, eps: float = 1e-5) -> jax.Array:
     """``nn.InstanceNorm2d`` without affine parameters: per sample and channel over H, W.
 
@@ -247,8 +281,7 @@ class ConvGRU(nnx.Module):
 
     def __call__(self, h: jax.Array, x: jax.Array) -> jax.Array:
         hx = jnp.concatenate([h, x], axis=-1)
-        z = jax.nn.sigmoid(self.convz(hx))
-        r = jax.nn.sigmoid(self.convr(hx))
+        z, r = (jax.nn.sigmoid(t) for t in conv_shared_input((self.convz, self.convr), hx))
         q = jnp.tanh(self.convq(jnp.concatenate([r * h, x], axis=-1)))
         return (1 - z) * h + z * q
 
