@@ -260,7 +260,7 @@ def test_conv_shared_input_equals_separate_convs():
     with jax.enable_x64(True):
         a = conv(6, 3, 3, dtype=jnp.float64, rngs=nnx.Rngs(0))
         b = conv(6, 5, 3, dtype=jnp.float64, rngs=nnx.Rngs(1))
-        b.bias[...] = jnp.linspace(-1.0, 1.0, 5)
+        b.bias[...] = jnp.linspace(-1.0, 1.0, 5, dtype=jnp.float32)
         x = jnp.asarray(np.random.default_rng(3).normal(size=(2, 7, 9, 6)))
         ya, yb = conv_shared_input((a, b), x)
         chex.assert_shape((ya, yb), [(2, 7, 9, 3), (2, 7, 9, 5)])
@@ -285,7 +285,7 @@ def test_conv_padded_inputs_equals_conv(ci, stride, bias):
     with jax.enable_x64(True):
         layer = conv(ci, 5, 7, stride=stride, padding=3, bias=bias, dtype=jnp.float64, rngs=nnx.Rngs(0))
         if bias:
-            layer.bias[...] = jnp.linspace(-1.0, 1.0, 5)
+            layer.bias[...] = jnp.linspace(-1.0, 1.0, 5, dtype=jnp.float32)
         x = jnp.asarray(np.random.default_rng(0).normal(size=(2, 9, 11, ci)))
         out = conv_padded_inputs(layer, x)
         chex.assert_shape(out, layer(x).shape)
