@@ -26,6 +26,31 @@ def timed(fn, args, repeat):
     return 1e3 * float(np.median(times))
 
 
+def loop_free_flops(lower) -> float | None:
+    """FLOPs of a computation as XLA's cost analysis counts them once every loop is unrolled.
+
+    ``lower``: a callable returning the ``jax.stages.Lowered`` computation; it is called with the
+    CPU attention's query chunking off (``ematch_jax.model.attention.QUERY_CHUNK_ROWS = None``).
+    The chunks run in a ``while`` loop, whose body the cost analysis counts once, not once per
+    trip: at 480x640 that hides 267 of 1368 GFLOPs. Chunking changes no arithmetic, so the
+    one-pass program's count is the chunked program's true count. Returns None where the
+    backend has no cost analysis.
+    """
+    from ematch_jax.model import attention
+
+    saved = attention.QUERY_CHUNK_ROWS
+    attention.QUERY_CHUNK_ROWS = None
+    try:
+        ca = lower().cost_analysis()
+    except Exception:  # noqa: BLE001 - not every backend implements cost_analysis
+        return None
+    finally:
+        attention.QUERY_CHUNK_ROWS = saved
+    if isinstance(ca, (list, tuple)):
+        ca = ca[0] if ca else {}
+    return float(ca["flops"]) if ca and "flops" in ca else None
+
+
 def profile_once(compiled, args, trace_dir: str, top: int = 15, hlo_text: str | None = None) -> dict:
     """Run ``compiled(*args)`` once under ``jax.profiler.trace`` and sum op time per model stage.
 

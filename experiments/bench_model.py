@@ -2,7 +2,9 @@
 
 For each task: compile the inference forward of the paper model (batch 1, ``--height`` x
 ``--width``, random but well-scaled parameters; or ``--checkpoint DIR``), run it ``--repeats``
-times and take the median; read the FLOPs of the compiled computation from XLA's cost analysis;
+times and take the median; read the FLOPs of the computation from XLA's cost analysis (counted
+with the attention's CPU query chunking off: the analysis counts a loop body once, see
+``_bench.loop_free_flops``; the compiled program's own figure is kept as ``cost_analysis``);
 measure the fp32 matmul FLOP/s of this machine in the same process (a large jitted ``jnp.dot``,
 median); report achieved FLOP/s, the "FLOPs / peak" time and the ratio of the two, the
 compile time, and memory (XLA's ``memory_analysis`` of the executable and the process's peak RSS).
@@ -93,6 +95,19 @@ def _memory(compiled) -> dict:
     return out
 
 
+def _lowered(predictor, shape: tuple, task: str, train: bool):
+    """The predictor's forward for ``shape``, lowered (not compiled)."""
+    import jax
+
+    from ematch_jax.model import forward
+
+    graphdef = predictor._graphdef
+    spec = jax.ShapeDtypeStruct(tuple(shape), predictor.dtype)
+    with predictor._scope():
+        return jax.jit(lambda p, a, b: forward(graphdef, p, a, b, task=task, train=train)).lower(
+            predictor._params, spec, spec)
+
+
 def matmul_flops_per_s(n: int, repeats: int) -> dict:
     """fp32 ``(n, n) @ (n, n)`` jitted; 2 n^3 FLOPs per run; median of ``repeats``."""
     import jax
@@ -171,13 +186,15 @@ def main(argv=None) -> int:
         first_s = time.perf_counter() - t0
         med, times = _median_time(lambda: jax.block_until_ready(compiled(params, jv0, jv1)), args.repeats)
         cost = _cost(compiled)
-        flops = cost.get("flops")
+        flops = _bench.loop_free_flops(lambda: _lowered(predictor, v0.shape, task, args.train)) or cost.get("flops")
         entry = {
             "median_s": med,
             "times_s": [round(t, 4) for t in times],
             "first_run_s": round(first_s, 4),
             "compile_s": round(compile_s, 2),
             "cost_analysis": cost,
+            "cost_analysis_note": "of the compiled program, whose attention loops count one trip; gflops: "
+                                  "the same computation without loops (_bench.loop_free_flops)",
             "memory_analysis": _memory(compiled),
         }
         if flops:

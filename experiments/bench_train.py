@@ -4,8 +4,10 @@
     python experiments/bench_train.py --quick               # smoke test: tiny model at 64x64
     python experiments/bench_train.py --set remat=true --set dtype=bfloat16
 
-Per task: the compiled step's FLOPs (``cost_analysis``), compile seconds, the median step time after
-compilation (full optimiser update included: forward, backward, clipping, AdamW), achieved FLOP/s,
+Per task: the step's FLOPs (XLA's ``cost_analysis``, counted with the attention's CPU query
+chunking off, because the analysis counts a loop body once: ``_bench.loop_free_flops``), compile
+seconds, the median step time after compilation (full optimiser update included: forward,
+backward, clipping, AdamW), achieved FLOP/s,
 ``compiled.memory_analysis()`` (temp + argument + output bytes) and the process's peak resident set.
 The machine's fp32 matmul FLOP/s is measured in the same run (a jitted 2048^2 matmul, median), so
 ``flops / peak`` is the step time this machine would need at its matmul speed.
@@ -107,7 +109,8 @@ def bench_task(task: str, preset: str, height: int, width: int, batch: int, repe
         jax.block_until_ready(m)
         times.append(time.perf_counter() - t)
     median = statistics.median(times[1:]) if repeats > 0 else times[0]
-    flops = _cost(compiled)
+    compiled_flops = _cost(compiled)
+    flops = _bench.loop_free_flops(lambda: jitted.lower(state, b, None)) or compiled_flops
     profile = None
     if profile_dir:
         holder = {"state": state}
@@ -124,6 +127,7 @@ def bench_task(task: str, preset: str, height: int, width: int, batch: int, repe
         "step_s_median": median,
         "step_s_all": times,
         "flops": flops,
+        "flops_compiled_cost_analysis": compiled_flops,
         "achieved_flops_per_s": (flops / median) if flops else None,
         "memory_analysis": _memory(compiled),
         "loss": float(m[f"{task}/loss"]),
