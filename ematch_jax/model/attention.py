@@ -96,12 +96,16 @@ def window_attention(q: jax.Array, k: jax.Array, v: jax.Array, *, splits: int,
     if shift:
         q, k, v = (jnp.roll(t, (-sh, -sw), axis=(1, 2)) for t in (q, k, v))
     qw, kw, vw = (split_windows(t, splits) for t in (q, k, v))
-    scores = jnp.einsum("bnlc,bnmc->bnlm", qw, kw) / math.sqrt(c)
+    # scores with the keys first, (B, K*K, key, query), softmax over axis -2: XLA:CPU then runs the
+    # three steps as separate kernels, 85 ms instead of 140-150 ms for (2, 64, 300, 128) (it fuses
+    # the key-last form into one slow YNNPACK fusion); the same values up to summation order
+    scores = jnp.einsum("bnmc,bnlc->bnml", kw, qw) / math.sqrt(c)
     scores = scores.astype(jnp.promote_types(scores.dtype, jnp.float32))
     if shift:
-        scores = scores + jnp.asarray(shift_window_mask(h, w, splits), scores.dtype)
-    attn = jax.nn.softmax(scores, axis=-1)
-    out = jnp.einsum("bnlm,bnmc->bnlc", attn.astype(vw.dtype), vw)
+        mask = shift_window_mask(h, w, splits).transpose(0, 2, 1)
+        scores = scores + jnp.asarray(mask, scores.dtype)
+    attn = jax.nn.softmax(scores, axis=-2)
+    out = jnp.einsum("bnml,bnmc->bnlc", attn.astype(vw.dtype), vw)
     out = merge_windows(out, splits, h, w)
     if shift:
         out = jnp.roll(out, (sh, sw), axis=(1, 2))
