@@ -106,7 +106,7 @@ def test_unified_loop_validates_checkpoints_and_exports(tmp_path):
     cfg = get_recipe("tiny", mode="unified", data=str(data), workdir=str(tmp_path / "w"), steps=4, batch_size=2,
                      crop=(32, 32), val_every=2, val_max_samples=2, ckpt_every=2, log_every=1, progress=False,
                      compile_cache="")  # no persistent-cache side effect on the test process
-    s = train(cfg, apply_fn=forward, init_fn=init)
+    s = train(cfg.replace(ckpt_async=False), apply_fn=forward, init_fn=init)  # synchronous saves
     assert s["steps"] == 4 and not s["resumed"]
     assert {"flow/loss", "disparity/loss", "lr", "samples_per_s"} <= set(s["final"])
     assert s["val"]["flow/EPE"] >= 0 and s["val"]["disparity/MAE"] >= 0 and s["best"]["step"] in (2, 4)
@@ -116,5 +116,5 @@ def test_unified_loop_validates_checkpoints_and_exports(tmp_path):
     assert [r["step"] for r in recs if r["kind"] == "val"] == [2, 4]
     assert sorted(p.name for p in (tmp_path / "w" / "checkpoints").iterdir() if p.name.isdigit()) == ["2", "4"]
     assert json.loads((tmp_path / "w" / "config.json").read_text())["model"]["tasks"] == ["flow", "disparity"]
-    again = train(cfg, apply_fn=forward, init_fn=init)  # rerun: restores step 4, nothing left to do
+    again = train(cfg, apply_fn=forward, init_fn=init)  # rerun (async saves): restores step 4, nothing left
     assert again["resumed"] and again["start_step"] == 4 and again["steps"] == 4

@@ -25,7 +25,8 @@ MODES = ("flow", "disparity", "unified")
 #: fields that may differ between the run in a workdir and a resumed run (everything else must match)
 RESUME_SAFE_FIELDS = frozenset(
     {"workdir", "data", "cache_dir", "log_every", "val_every", "val_max_samples", "keep_last", "ckpt_every",
-     "prefetch", "progress", "multihost", "num_devices", "export", "tensorboard", "compile_cache"}
+     "prefetch", "progress", "multihost", "num_devices", "export", "tensorboard", "compile_cache",
+     "ckpt_async"}
 )
 
 
@@ -44,8 +45,10 @@ class TrainConfig:
       ``schedule_extra`` (OneCycle length = ``steps + schedule_extra``; ``None`` = the release's
       10000 single-task / 20000 unified), ``weight_decay``, ``grad_clip``.
     - loss: ``gamma``, ``max_value``, ``loss_flow`` / ``loss_disparity`` (names of ``ematch_jax.losses.LOSSES``).
-    - bookkeeping: ``log_every``, ``ckpt_every``, ``keep_last``, ``val_every`` (0 = never),
-      ``val_max_samples``, ``progress`` (tqdm bar), ``tensorboard``.
+    - bookkeeping: ``log_every``, ``ckpt_every``, ``keep_last``, ``ckpt_async`` (Orbax writes in the
+      background while training goes on; False: every save completes before the next step, for
+      runs that get paused, e.g. SIGSTOPped, longer than Orbax's 300 s wait), ``val_every``
+      (0 = never), ``val_max_samples``, ``progress`` (tqdm bar), ``tensorboard``.
     - devices: ``num_devices`` (None = all), ``sharding`` (rule of ``train.sharding.PARAM_RULES``),
       ``multihost``, ``compile_cache`` (persistent XLA cache folder; ``""`` disables, ``None`` = default).
     """
@@ -79,6 +82,7 @@ class TrainConfig:
     log_every: int = 100
     ckpt_every: int = 1000
     keep_last: int = 3
+    ckpt_async: bool = True
     val_every: int = 10_000
     val_max_samples: int | None = 200
     progress: bool = True

@@ -286,7 +286,7 @@ def train(
     tx = make_optimizer(schedule, weight_decay=cfg.weight_decay, grad_clip=cfg.grad_clip)
     mesh = sh.make_mesh(cfg.num_devices)
     local_bs = sh.local_batch_size(cfg.batch_size, mesh)
-    ckpts = TrainCheckpoints(workdir, keep_last=cfg.keep_last)
+    ckpts = TrainCheckpoints(workdir, keep_last=cfg.keep_last, async_save=cfg.ckpt_async)
     log = MetricsLog(workdir, tensorboard=cfg.tensorboard, enabled=main)
 
     state = TrainState.create(params, tx, cfg.seed)
