@@ -297,7 +297,7 @@ def test_conv_padded_inputs_equals_conv(ci, stride, bias):
                     modes=("rev",))
 
 
-@pytest.mark.parametrize("n,ci,co,k", [(2, 96, 48, 3), (1, 64, 64, 5)])
+@pytest.mark.parametrize("n,ci,co,k", [(2, 96, 48, 3), (1, 64, 64, 5), (1, 16, 2, 3)])
 def test_conv_gemm_weight_grad(n, ci, co, k):
     """'same' convolutions with many channels take their CPU weight gradient from per-tap GEMMs: equal
     to XLA's transpose and to finite differences (float64)."""
@@ -329,6 +329,7 @@ def test_conv_gemm_weight_grad(n, ci, co, k):
             layers.conv_weight_grad_taps = real
         np.testing.assert_array_equal(out, ref(x, w))
         assert calls == [x.shape]  # the GEMM path was taken
+        assert layers.taps_weight_grad_pays(ci, co) and not layers.taps_weight_grad_pays(64, 32)
         rx, rw = jax.vjp(ref, x, w)[1](dy)
         chex.assert_trees_all_close((gx, gw), (rx, rw), atol=1e-10)
         check_grads(ours, (x, w), order=1, modes=("rev",))

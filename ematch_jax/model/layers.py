@@ -83,8 +83,21 @@ def torch_default_bias_init(fan_in: int):
 
 
 # Weight gradients of 'same' stride-1 convolutions as one GEMM per kernel tap (CPU only, Ci * Co at
-# least this): XLA:CPU's own weight-gradient convolution runs at a third of its forward speed there.
+# least this, or Co not a multiple of 32): XLA:CPU's own weight-gradient convolution runs at a third
+# of its forward speed there.
 GEMM_WEIGHT_GRAD_MIN_CHANNELS = 4096
+
+
+def taps_weight_grad_pays(ci: int, co: int) -> bool:
+    """Whether :func:`conv_weight_grad_taps` beats XLA:CPU's weight-gradient convolution for a 3x3
+    ``ci -> co`` convolution (measured at the TRN's and the refinement's training shapes, 2 cores).
+
+    Many channels: 96 -> 96 at 2x72x96 52 vs 77 ms, 256 -> 126 at 72x96 56 vs 129 ms. Output widths
+    that are not a multiple of 32 are slow in XLA's kernel at any size: 48 -> 48 at 2x144x192 117 vs
+    196 ms, 48 -> 24 83 vs 101 ms, 256 -> 2 at 72x96 7.8 vs 57 ms. Few channels with a multiple of
+    32 stay with XLA: 64 -> 32 at 2x144x192 84 vs 78 ms, 32 -> 32 58 vs 54 ms.
+    """
+    return ci * co >= GEMM_WEIGHT_GRAD_MIN_CHANNELS or co % 32 != 0
 
 
 def conv_weight_grad_taps(x: jax.Array, dy: jax.Array, kernel_hw: tuple, *, precision=None) -> jax.Array:
@@ -150,11 +163,11 @@ _conv_same_taps_grad.defvjp(_conv_same_fwd, _conv_same_bwd)
 def conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=None, rhs_dilation=None,
                          dimension_numbers=None, feature_group_count=1, precision=None, **kwargs):
     """``lax.conv_general_dilated`` (the signature ``nnx.Conv`` calls) whose weight gradient, on CPU,
-    for stride-1 'same' NHWC convolutions with odd kernels and ``Ci * Co >= GEMM_WEIGHT_GRAD_MIN_CHANNELS``,
+    for stride-1 'same' NHWC convolutions with odd kernels where :func:`taps_weight_grad_pays`,
     comes from :func:`conv_weight_grad_taps`. Same forward values; everything else goes to lax.
 
     Measured (2 cores, float32): 3x3 384 -> 128 at 72x96: weight gradient 129 -> 70 ms; 256 -> 192:
-    150 -> 66 ms; 96 -> 48 at 2x72x96: 54 -> 16 ms. Smaller channel counts gain nothing.
+    150 -> 66 ms; 96 -> 48 at 2x72x96: 54 -> 16 ms; more in :func:`taps_weight_grad_pays`.
     """
     kh, kw, ci, co = (rhs.shape if rhs.ndim == 4 else (0, 0, 0, 0))
     nhwc = rhs.ndim == 4 and dimension_numbers == jax.lax.conv_dimension_numbers(
@@ -163,7 +176,7 @@ def conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=None, r
         nhwc and not kwargs.get("preferred_element_type") and kwargs.get("out_sharding") is None
         and tuple(window_strides) == (1, 1) and feature_group_count == 1
         and tuple(lhs_dilation or (1, 1)) == (1, 1) and tuple(rhs_dilation or (1, 1)) == (1, 1)
-        and kh % 2 == 1 and kw % 2 == 1 and kh * kw > 1 and ci * co >= GEMM_WEIGHT_GRAD_MIN_CHANNELS
+        and kh % 2 == 1 and kw % 2 == 1 and kh * kw > 1 and taps_weight_grad_pays(ci, co)
         and not isinstance(padding, str)
         and tuple(tuple(p) for p in padding) == ((kh // 2, kh // 2), (kw // 2, kw // 2))
         and jax.default_backend() == "cpu")
