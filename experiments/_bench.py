@@ -27,7 +27,8 @@ def timed(fn, args, repeat):
 
 
 def loop_free_flops(lower) -> float | None:
-    """FLOPs of a computation as XLA's cost analysis counts them once every loop is unrolled.
+    """FLOPs of a computation as XLA's cost analysis counts them with the attention's query loop
+    unrolled (other loops, e.g. the TRN's with ``scan_unroll=False``, still count one trip).
 
     ``lower``: a callable returning the ``jax.stages.Lowered`` computation; it is called with the
     CPU attention's query chunking off (``ematch_jax.model.attention.QUERY_CHUNK_ROWS = None``).
