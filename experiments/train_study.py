@@ -38,9 +38,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 RUNS = ("flow", "disparity", "unified", "cross-flow", "cross-disparity")
 
 
-RETRIES = 3
-
-
 def _curve(workdir: Path, kind: str, key: str) -> list[tuple[int, float]]:
     """``[(step, value)]`` of ``key`` in the ``kind`` records of ``workdir``'s metrics, one per step: a
     resumed run logs the steps after its checkpoint again, and the later record is kept."""
@@ -56,24 +53,6 @@ def _val_curve(workdir: Path, task: str) -> list[tuple[int, float]]:
 
 def _train_curve(workdir: Path, task: str) -> list[tuple[int, float]]:
     return _curve(workdir, "train", f"{task}/loss")
-
-
-def train_resuming(cfg, retries: int = RETRIES) -> tuple[dict, int]:
-    """``(train(cfg) summary, retries used)``. An Orbax async save whose signal wait outlasts its
-    timeout (300 s: a process stopped or starved for minutes) raises ``TimeoutError`` at the next save;
-    the run is then resumed from its last complete checkpoint, which gives the same parameters as an
-    uninterrupted run (``tests/test_resume.py``)."""
-    from ematch_jax.train.trainer import train
-
-    for attempt in range(retries + 1):
-        try:
-            return train(cfg), attempt
-        except TimeoutError as e:
-            if attempt == retries:
-                raise
-            print(f"{cfg.workdir}: checkpoint save timed out ({e}); resuming from the last checkpoint "
-                  f"(retry {attempt + 1} of {retries})", file=sys.stderr)
-    raise AssertionError("unreachable")
 
 
 def baselines(data: Path, cache_dir: str | None, max_samples: int | None) -> dict:
@@ -153,6 +132,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
 
     from ematch_jax.train.recipes import apply_overrides, get_recipe
+    from ematch_jax.train.trainer import train
 
     t_all = time.perf_counter()
     out = Path(args.out)
@@ -162,7 +142,8 @@ def main(argv=None) -> int:
     runs = [r for r in args.runs.split(",") if r]
     base = dict(data=str(data), cache_dir=str(cache), steps=args.steps, val_every=args.val_every,
                 val_max_samples=args.val_max_samples, ckpt_every=args.val_every if args.val_every > 0 else max(args.steps, 1),
-                log_every=max(1, args.steps // 30), progress=False)
+                log_every=max(1, args.steps // 30), progress=False,
+                ckpt_async=False)  # a niced study can starve for minutes: no Orbax background-save timeouts
     settings = training_settings(data, args.overrides)
     results: dict = {}
     cfg = None
@@ -177,7 +158,7 @@ def main(argv=None) -> int:
             kw["init_from"] = str(src)
         cfg = apply_overrides(get_recipe("tiny", **kw), settings)
         t = time.perf_counter()
-        summary, retried = train_resuming(cfg)
+        summary = train(cfg)
         wd = Path(cfg.workdir)
         results[name] = {
             "mode": mode,
@@ -186,7 +167,6 @@ def main(argv=None) -> int:
             "train_loss": {task: _train_curve(wd, task) for task in cfg.tasks},
             "final": {task: (_val_curve(wd, task)[-1][1] if _val_curve(wd, task) else None) for task in cfg.tasks},
             "init_from": summary.get("init_from"),
-            "resumed_after_timeouts": retried,
         }
         print(f"{name}: {results[name]['final']} in {results[name]['seconds']:.0f} s", file=sys.stderr)
     trivial = baselines(data, str(cache), args.val_max_samples)
