@@ -40,6 +40,7 @@ def main(argv: list[str] | None = None) -> int:
         _top_parser().parse_args(argv[:1] or ["--help"])
         return 2
     name = argv[0]
+    keep_freed_memory()  # before JAX starts its threads: see ematch_jax.host_memory
     module_name, help_text = COMMANDS[name]
     module = importlib.import_module(module_name)
     parser = argparse.ArgumentParser(prog=f"ematch-jax {name}", description=help_text)
@@ -53,3 +54,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 from ematch_jax.errors import UserFacingError  # noqa: E402
+from ematch_jax.host_memory import keep_freed_memory  # noqa: E402

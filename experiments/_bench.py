@@ -1,10 +1,18 @@
-"""Small timing helpers shared by the micro-benchmarks in this folder."""
+"""Small timing helpers shared by the micro-benchmarks in this folder.
+
+Importing it applies :func:`ematch_jax.host_memory.keep_freed_memory` (before JAX's first computation),
+as the command-line tools do, so that benchmarks time what users run.
+"""
 from __future__ import annotations
 
 import time
 
-import jax
-import numpy as np
+from ematch_jax.host_memory import keep_freed_memory
+
+keep_freed_memory()
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
 
 
 def temp_mib(fn, args):

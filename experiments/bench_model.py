@@ -224,6 +224,7 @@ def main(argv=None) -> int:
             "affinity": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
             "xla_flags": os.environ.get("XLA_FLAGS", ""), "python": platform.python_version(),
             "machine": platform.machine(),
+            "host_malloc_kept": _bench.keep_freed_memory(),  # ematch_jax.host_memory
         },
         "targets": {"issue": "time_over_flops_over_peak <= 1.4 (about 7 s at 480x640 on 2 cores)",
                     "release_cpu_s_issue": {"flow": 43.6, "disparity": 20.4},

@@ -102,12 +102,16 @@ def bench_task(task: str, preset: str, height: int, width: int, batch: int, repe
     t = time.perf_counter()
     compiled = jitted.lower(state, b, None).compile()
     compile_s = time.perf_counter() - t
-    times = []
+    times, faults, sys_s = [], [], []
     for _ in range(repeats + 1):
+        r0 = resource.getrusage(resource.RUSAGE_SELF)
         t = time.perf_counter()
         state, m = compiled(state, b, None)
         jax.block_until_ready(m)
         times.append(time.perf_counter() - t)
+        r1 = resource.getrusage(resource.RUSAGE_SELF)
+        faults.append(r1.ru_minflt - r0.ru_minflt)
+        sys_s.append(round(r1.ru_stime - r0.ru_stime, 3))
     median = statistics.median(times[1:]) if repeats > 0 else times[0]
     compiled_flops = _cost(compiled)
     flops = _bench.loop_free_flops(lambda: jitted.lower(state, b, None)) or compiled_flops
@@ -126,6 +130,8 @@ def bench_task(task: str, preset: str, height: int, width: int, batch: int, repe
         "compile_s": compile_s,
         "step_s_median": median,
         "step_s_all": times,
+        "page_faults_per_step": faults,  # minor faults: temporaries the kernel maps in anew
+        "system_s_per_step": sys_s,
         "flops": flops,
         "flops_compiled_cost_analysis": compiled_flops,
         "achieved_flops_per_s": (flops / median) if flops else None,
@@ -169,6 +175,7 @@ def main(argv=None) -> int:
         "preset": args.preset,
         "input": [args.batch, args.height, args.width],
         "overrides": overrides,
+        "host_malloc_kept": _bench.keep_freed_memory(),  # ematch_jax.host_memory
         "matmul_fp32_flops_per_s": peak,
         "tasks": {},
     }
