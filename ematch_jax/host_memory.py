@@ -9,7 +9,8 @@ of system time per step on the 2-core CPU; with :func:`keep_freed_memory` it tak
 went 14.0-14.3 -> 12.9-13.2 s (back-to-back processes, ``experiments/bench_train.py``).
 
 The price: the process keeps its peak heap (what one step needs) for its lifetime; the memory is
-reused by the next call rather than given back. The command-line tools and benchmarks call
+reused by the next call rather than given back. The ``ematch-jax`` commands and
+``experiments/bench_model.py`` / ``bench_train.py`` (through ``experiments/_bench.py``) call
 :func:`keep_freed_memory` on start; a library user can call it before the first JAX computation.
 ``EMATCH_JAX_HOST_MALLOC=system`` leaves glibc's defaults alone. Elsewhere than glibc (macOS, musl)
 it does nothing.
