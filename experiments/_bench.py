@@ -34,6 +34,30 @@ def timed(fn, args, repeat):
     return 1e3 * float(np.median(times))
 
 
+def host_cpu_jiffies() -> tuple[int, int] | None:
+    """``(steal, total)`` CPU jiffies of the whole machine from ``/proc/stat`` (Linux), else None.
+
+    Steal is time the hypervisor gave this VM's virtual CPUs to someone else: on a shared cloud
+    machine it is the part of a slow run that no change to the code can explain.
+    """
+    try:
+        with open("/proc/stat") as f:
+            fields = f.readline().split()
+    except OSError:
+        return None
+    if not fields or fields[0] != "cpu" or len(fields) < 9:
+        return None
+    ticks = [int(x) for x in fields[1:]]
+    return ticks[7], sum(ticks[:8])  # user nice system idle iowait irq softirq steal (guest is in user)
+
+
+def steal_fraction(before, after) -> float | None:
+    """Share of all CPU time between two :func:`host_cpu_jiffies` readings that was stolen (0..1)."""
+    if before is None or after is None or after[1] <= before[1]:
+        return None
+    return round((after[0] - before[0]) / (after[1] - before[1]), 3)
+
+
 def loop_free_flops(lower) -> float | None:
     """FLOPs of a computation as XLA's cost analysis counts them with the attention's query loop
     unrolled (other loops, e.g. the TRN's with ``scan_unroll=False``, still count one trip).

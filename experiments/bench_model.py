@@ -7,7 +7,8 @@ with the attention's CPU query chunking off: the analysis counts a loop body onc
 ``_bench.loop_free_flops``; the compiled program's own figure is kept as ``cost_analysis``);
 measure the fp32 matmul FLOP/s of this machine in the same process (a large jitted ``jnp.dot``,
 median); report achieved FLOP/s, the "FLOPs / peak" time and the ratio of the two, the
-compile time, and memory (XLA's ``memory_analysis`` of the executable and the process's peak RSS).
+compile time, memory (XLA's ``memory_analysis`` of the executable and the process's peak RSS), and
+the share of the machine's CPU time the hypervisor stole during the timed runs (``/proc/stat``).
 
     python experiments/bench_model.py                    # full size (480x640), both tasks
     python experiments/bench_model.py --quick            # small smoke run (64x96, 2 repeats)
@@ -184,13 +185,16 @@ def main(argv=None) -> int:
         t0 = time.perf_counter()
         jax.block_until_ready(compiled(params, jv0, jv1))
         first_s = time.perf_counter() - t0
+        j0 = _bench.host_cpu_jiffies()
         med, times = _median_time(lambda: jax.block_until_ready(compiled(params, jv0, jv1)), args.repeats)
+        steal = _bench.steal_fraction(j0, _bench.host_cpu_jiffies())
         cost = _cost(compiled)
         flops = _bench.loop_free_flops(lambda: _lowered(predictor, v0.shape, task, args.train)) or cost.get("flops")
         entry = {
             "median_s": med,
             "times_s": [round(t, 4) for t in times],
             "first_run_s": round(first_s, 4),
+            "cpu_steal_fraction": steal,  # of the machine's CPU time during the timed runs (hypervisor)
             "compile_s": round(compile_s, 2),
             "cost_analysis": cost,
             "cost_analysis_note": "of the compiled program, whose attention loops count one trip; gflops: "

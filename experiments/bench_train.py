@@ -9,6 +9,9 @@ chunking off, because the analysis counts a loop body once: ``_bench.loop_free_f
 seconds, the median step time after compilation (full optimiser update included: forward,
 backward, clipping, AdamW), achieved FLOP/s,
 ``compiled.memory_analysis()`` (temp + argument + output bytes) and the process's peak resident set.
+Per step also: minor page faults, the process's user and system CPU seconds, and the share of the
+machine's CPU time the hypervisor stole (``/proc/stat``), which tells a slow run on a shared machine
+from a slow step.
 The machine's fp32 matmul FLOP/s is measured in the same run (a jitted 2048^2 matmul, median), so
 ``flops / peak`` is the step time this machine would need at its matmul speed.
 Targets (issue 4): at most half of the release's 17.8 s (flow) / 24.3 s (disparity) per step on the 2-core CPU.
@@ -102,16 +105,18 @@ def bench_task(task: str, preset: str, height: int, width: int, batch: int, repe
     t = time.perf_counter()
     compiled = jitted.lower(state, b, None).compile()
     compile_s = time.perf_counter() - t
-    times, faults, sys_s = [], [], []
+    times, faults, sys_s, user_s, steal = [], [], [], [], []
     for _ in range(repeats + 1):
-        r0 = resource.getrusage(resource.RUSAGE_SELF)
+        r0, j0 = resource.getrusage(resource.RUSAGE_SELF), _bench.host_cpu_jiffies()
         t = time.perf_counter()
         state, m = compiled(state, b, None)
         jax.block_until_ready(m)
         times.append(time.perf_counter() - t)
-        r1 = resource.getrusage(resource.RUSAGE_SELF)
+        r1, j1 = resource.getrusage(resource.RUSAGE_SELF), _bench.host_cpu_jiffies()
         faults.append(r1.ru_minflt - r0.ru_minflt)
         sys_s.append(round(r1.ru_stime - r0.ru_stime, 3))
+        user_s.append(round(r1.ru_utime - r0.ru_utime, 3))
+        steal.append(_bench.steal_fraction(j0, j1))
     median = statistics.median(times[1:]) if repeats > 0 else times[0]
     compiled_flops = _cost(compiled)
     flops = _bench.loop_free_flops(lambda: jitted.lower(state, b, None)) or compiled_flops
@@ -132,6 +137,8 @@ def bench_task(task: str, preset: str, height: int, width: int, batch: int, repe
         "step_s_all": times,
         "page_faults_per_step": faults,  # minor faults: temporaries the kernel maps in anew
         "system_s_per_step": sys_s,
+        "user_s_per_step": user_s,  # CPU seconds of all threads: / step time = cores kept busy
+        "cpu_steal_fraction_per_step": steal,  # of the machine's CPU time, taken by the hypervisor
         "flops": flops,
         "flops_compiled_cost_analysis": compiled_flops,
         "achieved_flops_per_s": (flops / median) if flops else None,
