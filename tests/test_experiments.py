@@ -213,3 +213,17 @@ def test_ablations_end_to_end(tiny_data, tmp_path, monkeypatch, capsys):
     assert ablations.main(args) == 0 and trained == ["baseline", "wo_sca"]
     with pytest.raises(SystemExit):
         ablations.main(["--out", str(tmp_path / "x"), "--variants", "wo_everything"])
+
+
+def test_bench_steal_fraction():
+    import _bench
+
+    assert _bench.steal_fraction((10, 1000), (30, 1400)) == 0.05  # 20 of 400 jiffies stolen
+    assert _bench.steal_fraction(None, (30, 1400)) is None
+    assert _bench.steal_fraction((10, 1000), (10, 1000)) is None  # no time passed: no share
+    reading = _bench.host_cpu_jiffies()
+    if Path("/proc/stat").exists():
+        steal, total = reading
+        assert 0 <= steal <= total
+    else:
+        assert reading is None
