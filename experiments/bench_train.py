@@ -119,7 +119,9 @@ def bench_task(task: str, preset: str, height: int, width: int, batch: int, repe
         steal.append(_bench.steal_fraction(j0, j1))
     median = statistics.median(times[1:]) if repeats > 0 else times[0]
     compiled_flops = _cost(compiled)
-    flops = _bench.loop_free_flops(lambda: jitted.lower(state, b, None)) or compiled_flops
+    # a new function, so that the FLOP count's program is traced afresh under loop_free_flops' settings
+    fresh, _ = jit_train_step(lambda *a: step(*a), mesh, state)
+    flops = _bench.loop_free_flops(lambda: fresh.lower(state, b, None)) or compiled_flops
     profile = None
     if profile_dir:
         holder = {"state": state}
