@@ -299,8 +299,8 @@ def test_conv_padded_inputs_equals_conv(ci, stride, bias):
 
 @pytest.mark.parametrize("n,ci,co,k", [(2, 96, 48, 3), (1, 64, 64, 5), (1, 16, 2, 3)])
 def test_conv_gemm_weight_grad(n, ci, co, k):
-    """'same' convolutions with many channels take their CPU weight gradient from per-tap GEMMs: equal
-    to XLA's transpose and to finite differences (float64)."""
+    """'same' convolutions with many channels take their CPU weight gradient from per-tap GEMMs where the
+    native kernel does not apply (here: float64): equal to XLA's transpose and to finite differences."""
     from jax.test_util import check_grads
 
     from ematch_jax.model import layers

@@ -13,6 +13,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
+from . import conv_weight_grad_cpu
+
 
 def _fans(shape) -> tuple[int, int]:
     """``(fan_in, fan_out)`` of an HWIO conv kernel or an ``(in, out)`` linear kernel."""
@@ -160,27 +162,60 @@ def _conv_same_bwd(precision, res, g):
 _conv_same_taps_grad.defvjp(_conv_same_fwd, _conv_same_bwd)
 
 
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4))
+def _conv_native_grad(x, w, strides, padding, precision):
+    return _conv(x, w, strides, padding, precision)
+
+
+def _conv(x, w, strides, padding, precision):
+    return jax.lax.conv_general_dilated(x, w, strides, padding, dimension_numbers=("NHWC", "HWIO", "NHWC"),
+                                        precision=precision)
+
+
+def _conv_native_fwd(x, w, strides, padding, precision):
+    return _conv(x, w, strides, padding, precision), (x, w)
+
+
+def _conv_native_bwd(strides, padding, precision, res, g):
+    x, w = res
+    dx = jax.vjp(lambda x_: _conv(x_, w, strides, padding, precision), x)[1](g)[0]
+    dw = conv_weight_grad_cpu.conv_weight_grad(x, g.astype(x.dtype), w.shape[:2], strides, padding)
+    return dx, dw.astype(w.dtype)
+
+
+_conv_native_grad.defvjp(_conv_native_fwd, _conv_native_bwd)
+
+
 def conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=None, rhs_dilation=None,
                          dimension_numbers=None, feature_group_count=1, precision=None, **kwargs):
-    """``lax.conv_general_dilated`` (the signature ``nnx.Conv`` calls) whose weight gradient, on CPU,
-    for stride-1 'same' NHWC convolutions with odd kernels where :func:`taps_weight_grad_pays`,
-    comes from :func:`conv_weight_grad_taps`. Same forward values; everything else goes to lax.
+    """``lax.conv_general_dilated`` (the signature ``nnx.Conv`` calls) with faster weight gradients on
+    CPU for NHWC convolutions with explicit symmetric padding and a kernel larger than 1x1. Same
+    forward values; everything else goes to lax.
 
-    Measured (2 cores, float32): 3x3 384 -> 128 at 72x96: weight gradient 129 -> 70 ms; 256 -> 192:
-    150 -> 66 ms; 96 -> 48 at 2x72x96: 54 -> 16 ms; more in :func:`taps_weight_grad_pays`.
+    - float32, where :func:`ematch_jax.model.conv_weight_grad_cpu.available` (x86-64 with AVX-512):
+      the native kernel, any stride (3x3 64 -> 32 at 2x144x192: 68 -> 19 ms, 384 -> 128 at 72x96:
+      129 -> 73 ms);
+    - otherwise, stride 1 with 'same' padding and odd kernels where :func:`taps_weight_grad_pays`:
+      :func:`conv_weight_grad_taps` (3x3 384 -> 128 at 72x96: 129 -> 70 ms; 256 -> 192: 150 -> 66 ms;
+      96 -> 48 at 2x72x96: 54 -> 16 ms).
     """
     kh, kw, ci, co = (rhs.shape if rhs.ndim == 4 else (0, 0, 0, 0))
     nhwc = rhs.ndim == 4 and dimension_numbers == jax.lax.conv_dimension_numbers(
         lhs.shape, rhs.shape, ("NHWC", "HWIO", "NHWC"))
-    eligible = (
+    explicit = not isinstance(padding, str)
+    pads = tuple(tuple(int(q) for q in p) for p in padding) if explicit else ()
+    plain = (
         nhwc and not kwargs.get("preferred_element_type") and kwargs.get("out_sharding") is None
-        and tuple(window_strides) == (1, 1) and feature_group_count == 1
+        and feature_group_count == 1 and explicit and kh * kw > 1
         and tuple(lhs_dilation or (1, 1)) == (1, 1) and tuple(rhs_dilation or (1, 1)) == (1, 1)
-        and kh % 2 == 1 and kw % 2 == 1 and kh * kw > 1 and taps_weight_grad_pays(ci, co)
-        and not isinstance(padding, str)
-        and tuple(tuple(p) for p in padding) == ((kh // 2, kh // 2), (kw // 2, kw // 2))
         and jax.default_backend() == "cpu")
-    if eligible:
+    strides = tuple(int(s) for s in window_strides)
+    taps = (plain and strides == (1, 1) and kh % 2 == 1 and kw % 2 == 1 and taps_weight_grad_pays(ci, co)
+            and pads == ((kh // 2, kh // 2), (kw // 2, kw // 2)))
+    if (plain and lhs.dtype == jnp.float32 and rhs.dtype == jnp.float32 and all(a == b for a, b in pads)
+            and conv_weight_grad_cpu.available()):
+        return _conv_native_grad(lhs, rhs, strides, pads, precision)
+    if taps:
         return _conv_same_taps_grad(lhs, rhs, precision)
     return jax.lax.conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=lhs_dilation,
                                         rhs_dilation=rhs_dilation, dimension_numbers=dimension_numbers,
@@ -223,10 +258,11 @@ def conv_padded_inputs(layer: nnx.Conv, x: jax.Array, multiple: int = 4) -> jax.
         return layer(x)
     dtype = layer.dtype or x.dtype
     kernel = jnp.pad(jnp.asarray(layer.kernel[...], dtype), ((0, 0), (0, 0), (0, pad), (0, 0)))
-    y = jax.lax.conv_general_dilated(
-        jnp.pad(x.astype(dtype), ((0, 0), (0, 0), (0, 0), (0, pad))), kernel,
-        window_strides=tuple(layer.strides), padding=tuple(tuple(p) for p in layer.padding),
-        dimension_numbers=("NHWC", "HWIO", "NHWC"), precision=layer.precision)
+    x = jnp.pad(x.astype(dtype), ((0, 0), (0, 0), (0, 0), (0, pad)))
+    y = conv_general_dilated(
+        x, kernel, tuple(layer.strides), tuple(tuple(p) for p in layer.padding),
+        dimension_numbers=jax.lax.conv_dimension_numbers(x.shape, kernel.shape, ("NHWC", "HWIO", "NHWC")),
+        precision=layer.precision)
     if layer.use_bias:
         y = y + jnp.asarray(layer.bias[...], dtype)
     return y

@@ -1,0 +1,219 @@
+// Weight gradient of a 2-D NHWC float32 convolution on x86-64 CPUs with AVX-512, for XLA's typed FFI.
+//
+//   dw[i, j, c, o] = sum_{n, ho, wo} x[n, sh*ho + i - ph, sw*wo + j - pw, c] * dy[n, ho, wo, o]
+//
+// (zero outside x), i.e. what jax.vjp of lax.conv_general_dilated(x, w, (sh, sw), ((ph, ph), (pw, pw)),
+// ("NHWC", "HWIO", "NHWC")) gives for w. Compiled and loaded by conv_weight_grad_cpu.py; see there for why
+// (XLA:CPU's own kernel runs narrow weight gradients at 20-36 GFLOP/s, on one core).
+//
+// Work: the output rows of each image are cut into bands of `rows` rows. For one band, every tap (i, j)
+// and every tile of CT input channels x 16*NV output channels keeps its CT*NV AVX-512 accumulators in
+// registers while it walks the band's rows and columns (one 16-wide load of dy per vector, one broadcast
+// of x per input channel, CT*NV fused multiply-adds per output pixel), then adds them to the band's
+// partial sum. The band's x and dy rows stay in L2 across taps and tiles.
+//
+// Determinism: the bands are grouped into at most kParts contiguous parts; each part sums its bands in
+// order into its own buffer, and the parts are added in order at the end. Which thread runs a part
+// does not change the result, so the same inputs give the same bits on any number of threads.
+//
+// Threads: the calling thread and up to (threads - 1) tasks on XLA's own CPU thread pool claim parts
+// from an atomic counter. A task that starts late finds nothing left and returns; the caller only
+// waits for parts that a running thread has claimed, so the call cannot deadlock.
+#include <immintrin.h>
+
+#include <algorithm>
+#include <atomic>
+#include <cstdint>
+#include <cstring>
+#include <memory>
+#include <thread>
+#include <vector>
+
+#include "xla/ffi/api/ffi.h"
+
+namespace ffi = xla::ffi;
+
+namespace {
+
+constexpr int64_t kParts = 4;
+
+struct Geometry {
+  int64_t n, h, w, ci;   // x
+  int64_t ho, wo, co;    // dy
+  int64_t kh, kw;        // kernel
+  int64_t sh, sw, ph, pw;
+};
+
+// acc[c][v] += x[wx(wo), c] * dy[wo, 16 v : 16 v + 16] over the columns [wlo, whi) of one row pair.
+template <int NV, int CT>
+inline void RowTile(const float* __restrict xr, const float* __restrict dr, int64_t wlo, int64_t whi,
+                    int64_t xstep, int64_t co, __mmask16 last, __m512* __restrict sums) {
+  // A local copy: __m512 may alias float, so accumulating through `sums` would store every
+  // accumulator back to memory at each column (half the speed).
+  __m512 acc[CT * NV];
+#pragma GCC unroll 64
+  for (int k = 0; k < CT * NV; ++k) acc[k] = sums[k];
+  for (int64_t wo = wlo; wo < whi; ++wo) {
+    const float* xp = xr + wo * xstep;
+    const float* dp = dr + wo * co;
+    __m512 d[NV];
+    for (int v = 0; v < NV - 1; ++v) d[v] = _mm512_loadu_ps(dp + 16 * v);
+    d[NV - 1] = _mm512_maskz_loadu_ps(last, dp + 16 * (NV - 1));
+    for (int c = 0; c < CT; ++c) {
+      const __m512 b = _mm512_set1_ps(xp[c]);
+      for (int v = 0; v < NV; ++v) acc[c * NV + v] = _mm512_fmadd_ps(b, d[v], acc[c * NV + v]);
+    }
+  }
+#pragma GCC unroll 64
+  for (int k = 0; k < CT * NV; ++k) sums[k] = acc[k];
+}
+
+// One tap and one CT x 16*NV tile over the rows [h0, h1) of image n, added into dw.
+template <int NV, int CT>
+void BandTile(const Geometry& g, const float* x, const float* dy, float* dw, int64_t n, int64_t h0,
+              int64_t h1, int64_t i, int64_t j, int64_t c0, int64_t o0, __mmask16 last) {
+  __m512 acc[CT * NV];
+  for (int k = 0; k < CT * NV; ++k) acc[k] = _mm512_setzero_ps();
+  // columns with 0 <= sw * wo + j - pw < w
+  const int64_t lead = g.pw - j;
+  const int64_t wlo = lead > 0 ? (lead + g.sw - 1) / g.sw : 0;
+  const int64_t whi = std::min<int64_t>(g.wo, g.w - 1 + lead >= 0 ? (g.w - 1 + lead) / g.sw + 1 : 0);
+  if (wlo < whi) {
+    for (int64_t ho = h0; ho < h1; ++ho) {
+      const int64_t hx = g.sh * ho + i - g.ph;
+      if (hx < 0 || hx >= g.h) continue;
+      // the x pixel of output column wo is xr + wo * sw * ci (xr itself may point before the row)
+      const float* xr = x + ((n * g.h + hx) * g.w - lead) * g.ci + c0;
+      const float* dr = dy + (n * g.ho + ho) * g.wo * g.co + o0;
+      RowTile<NV, CT>(xr, dr, wlo, whi, g.sw * g.ci, g.co, last, acc);
+    }
+  }
+  float* out = dw + ((i * g.kw + j) * g.ci + c0) * g.co + o0;
+  for (int c = 0; c < CT; ++c) {
+    float* op = out + c * g.co;
+    for (int v = 0; v < NV - 1; ++v)
+      _mm512_storeu_ps(op + 16 * v, _mm512_add_ps(_mm512_loadu_ps(op + 16 * v), acc[c * NV + v]));
+    const int v = NV - 1;
+    _mm512_mask_storeu_ps(op + 16 * v, last,
+                          _mm512_add_ps(_mm512_maskz_loadu_ps(last, op + 16 * v), acc[c * NV + v]));
+  }
+}
+
+// BandTile with a run-time tile height ct <= CT (the input channels left over at the end).
+template <int NV, int CT>
+void BandTileUpTo(const Geometry& g, const float* x, const float* dy, float* dw, int64_t n, int64_t h0,
+                  int64_t h1, int64_t i, int64_t j, int64_t c0, int64_t o0, __mmask16 last, int64_t ct) {
+  if constexpr (CT > 1) {
+    if (ct < CT) return BandTileUpTo<NV, CT - 1>(g, x, dy, dw, n, h0, h1, i, j, c0, o0, last, ct);
+  }
+  BandTile<NV, CT>(g, x, dy, dw, n, h0, h1, i, j, c0, o0, last);
+}
+
+// Tile height for NV output vectors: CT * NV accumulators, plus NV dy vectors and a broadcast, of 32.
+template <int NV>
+constexpr int TileHeight() { return NV == 1 ? 16 : NV == 2 ? 12 : NV == 3 ? 8 : 6; }
+
+template <int NV>
+void BandColumns(const Geometry& g, const float* x, const float* dy, float* dw, int64_t n, int64_t h0,
+                 int64_t h1, int64_t o0, __mmask16 last) {
+  constexpr int CT = TileHeight<NV>();
+  for (int64_t i = 0; i < g.kh; ++i)
+    for (int64_t j = 0; j < g.kw; ++j)
+      for (int64_t c0 = 0; c0 < g.ci; c0 += CT)
+        BandTileUpTo<NV, CT>(g, x, dy, dw, n, h0, h1, i, j, c0, o0, last, std::min<int64_t>(CT, g.ci - c0));
+}
+
+// Every tap and tile of the rows [h0, h1) of image n, added into dw.
+void Band(const Geometry& g, const float* x, const float* dy, float* dw, int64_t n, int64_t h0, int64_t h1) {
+  for (int64_t o0 = 0; o0 < g.co;) {
+    const int64_t rest = g.co - o0;
+    int nv = static_cast<int>(std::min<int64_t>(4, (rest + 15) / 16));
+    if (nv == 4 && rest > 64) nv = 2;  // wide outputs: 32-column tiles of 12 input channels
+    const int64_t width = std::min<int64_t>(rest, 16 * nv);
+    const int tail = static_cast<int>(width - 16 * (nv - 1));
+    const __mmask16 last = static_cast<__mmask16>((1u << tail) - 1u);
+    switch (nv) {
+      case 1: BandColumns<1>(g, x, dy, dw, n, h0, h1, o0, last); break;
+      case 2: BandColumns<2>(g, x, dy, dw, n, h0, h1, o0, last); break;
+      case 3: BandColumns<3>(g, x, dy, dw, n, h0, h1, o0, last); break;
+      default: BandColumns<4>(g, x, dy, dw, n, h0, h1, o0, last); break;
+    }
+    o0 += width;
+  }
+}
+
+struct Job {
+  Geometry g;
+  const float* x;
+  const float* dy;
+  int64_t rows, bands_per_image, bands, parts, size;
+  std::unique_ptr<float[]> partial;  // parts x size
+  std::atomic<int64_t> next{0};
+  std::atomic<int64_t> done{0};
+};
+
+void RunParts(Job& job) {
+  for (int64_t p; (p = job.next.fetch_add(1, std::memory_order_relaxed)) < job.parts;) {
+    float* acc = job.partial.get() + p * job.size;
+    std::fill(acc, acc + job.size, 0.0f);
+    const int64_t b0 = p * job.bands / job.parts, b1 = (p + 1) * job.bands / job.parts;
+    for (int64_t b = b0; b < b1; ++b) {
+      const int64_t n = b / job.bands_per_image, r = b % job.bands_per_image;
+      Band(job.g, job.x, job.dy, acc, n, r * job.rows, std::min(job.g.ho, (r + 1) * job.rows));
+    }
+    job.done.fetch_add(1, std::memory_order_release);
+  }
+}
+
+ffi::Error WeightGrad(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> dy,
+                      ffi::ResultBuffer<ffi::F32> dw, int64_t sh, int64_t sw, int64_t ph, int64_t pw,
+                      int64_t rows, int64_t threads) {
+  const auto xd = x.dimensions(), dd = dy.dimensions(), wd = dw->dimensions();
+  if (xd.size() != 4 || dd.size() != 4 || wd.size() != 4)
+    return ffi::Error::InvalidArgument("conv_weight_grad: x, dy and dw must be rank 4 (NHWC, NHWC, HWIO)");
+  Geometry g{xd[0], xd[1], xd[2], xd[3], dd[1], dd[2], dd[3], wd[0], wd[1], sh, sw, ph, pw};
+  if (dd[0] != g.n || wd[2] != g.ci || wd[3] != g.co || sh < 1 || sw < 1 || ph < 0 || pw < 0 ||
+      g.ho != (g.h + 2 * ph - g.kh) / sh + 1 || g.wo != (g.w + 2 * pw - g.kw) / sw + 1 || rows < 1)
+    return ffi::Error::InvalidArgument("conv_weight_grad: shapes of x, dy and dw do not form a convolution");
+  float* out = dw->typed_data();
+  const int64_t size = g.kh * g.kw * g.ci * g.co;
+  if (g.n == 0 || g.ho == 0 || g.wo == 0) {
+    std::fill(out, out + size, 0.0f);
+    return ffi::Error::Success();
+  }
+  auto job = std::make_shared<Job>();
+  job->g = g;
+  job->x = x.typed_data();
+  job->dy = dy.typed_data();
+  job->rows = rows;
+  job->bands_per_image = (g.ho + rows - 1) / rows;
+  job->bands = g.n * job->bands_per_image;
+  job->parts = std::min(kParts, job->bands);
+  job->size = size;
+  job->partial.reset(new float[job->parts * size]);
+  const int64_t helpers = std::min({std::max<int64_t>(pool.num_threads(), 1) - 1, threads - 1, job->parts - 1});
+  for (int64_t t = 0; t < helpers; ++t) pool.Schedule([job] { RunParts(*job); });
+  RunParts(*job);
+  while (job->done.load(std::memory_order_acquire) < job->parts) std::this_thread::yield();
+  std::memcpy(out, job->partial.get(), size * sizeof(float));
+  for (int64_t p = 1; p < job->parts; ++p) {
+    const float* src = job->partial.get() + p * size;
+    for (int64_t k = 0; k < size; ++k) out[k] += src[k];
+  }
+  return ffi::Error::Success();
+}
+
+}  // namespace
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(EmatchConvWeightGradF32, WeightGrad,
+                              ffi::Ffi::Bind()
+                                  .Ctx<ffi::ThreadPool>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>()
+                                  .Attr<int64_t>("sh")
+                                  .Attr<int64_t>("sw")
+                                  .Attr<int64_t>("ph")
+                                  .Attr<int64_t>("pw")
+                                  .Attr<int64_t>("rows")
+                                  .Attr<int64_t>("threads"));

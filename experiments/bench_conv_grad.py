@@ -1,0 +1,97 @@
+"""Weight gradients of the paper model's convolutions at its training shapes (288x384, batch 1): XLA's
+own, the per-tap GEMMs (``layers.conv_weight_grad_taps``, stride 1 only) and the native CPU kernel
+(``ematch_jax/model/conv_weight_grad.cc``); prints JSON with milliseconds (median) and GFLOP/s.
+
+    python experiments/bench_conv_grad.py              # the shapes below, 7 repeats
+    python experiments/bench_conv_grad.py --quick      # two small shapes, 2 repeats (smoke test)
+
+The shapes: the TRN's 3x3 convolutions at 1/2 resolution (two images: 2x144x192) and 1/4 (2x72x96),
+its stride-2 downsampling, the 7x7 stride-2 stem on the padded 16-channel voxels, and the
+refinement's ConvGRU and motion-encoder convolutions (one estimate at 1/4 resolution: 1x72x96).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+# (n, h, w, ci, co, k, stride)
+SHAPES = [
+    (2, 144, 192, 64, 32, 3, 1), (2, 144, 192, 48, 32, 3, 1), (2, 144, 192, 32, 32, 3, 1),
+    (2, 144, 192, 48, 48, 3, 1), (2, 144, 192, 64, 64, 3, 1), (2, 144, 192, 64, 48, 3, 2),
+    (2, 72, 96, 96, 96, 3, 1), (2, 288, 384, 16, 64, 7, 2),
+    (1, 72, 96, 384, 256, 3, 1), (1, 72, 96, 384, 128, 3, 1), (1, 72, 96, 256, 192, 3, 1),
+    (1, 72, 96, 256, 126, 3, 1), (1, 72, 96, 256, 2, 3, 1),
+]
+QUICK = [(1, 24, 32, 32, 32, 3, 1), (1, 24, 32, 16, 24, 3, 2)]
+
+
+def _time(fn, args, repeats: int) -> float:
+    import jax
+
+    jax.block_until_ready(fn(*args))
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        times.append(time.perf_counter() - t)
+    return statistics.median(times)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--repeats", type=int, default=7)
+    ap.add_argument("--quick", action="store_true")
+    args = ap.parse_args(argv)
+
+    from ematch_jax.host_memory import keep_freed_memory
+
+    keep_freed_memory()
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from ematch_jax.model import conv_weight_grad_cpu as cw
+    from ematch_jax.model import layers
+
+    repeats = 2 if args.quick else args.repeats
+    rows = []
+    rng = np.random.default_rng(0)
+    for n, h, w, ci, co, k, s in (QUICK if args.quick else SHAPES):
+        p = ((k // 2, k // 2),) * 2
+        ho, wo = (h + 2 * p[0][0] - k) // s + 1, (w + 2 * p[1][0] - k) // s + 1
+        x = jnp.asarray(rng.normal(size=(n, h, w, ci)), jnp.float32)
+        dy = jnp.asarray(rng.normal(size=(n, ho, wo, co)), jnp.float32)
+        w0 = jnp.zeros((k, k, ci, co), jnp.float32)
+
+        def xla(x, dy, s=s, p=p, w0=w0):
+            conv = lambda w_: jax.lax.conv_general_dilated(x, w_, (s, s), p,  # noqa: E731
+                                                           dimension_numbers=("NHWC", "HWIO", "NHWC"))
+            return jax.vjp(conv, w0)[1](dy)[0]
+
+        flops = 2.0 * k * k * ci * co * n * ho * wo
+        row = {"shape": f"{k}x{k} {ci}->{co} stride {s} at {n}x{h}x{w}", "gflop": round(flops / 1e9, 3),
+               "xla_ms": round(1e3 * _time(jax.jit(xla), (x, dy), repeats), 2)}
+        if s == 1:
+            taps = jax.jit(lambda x, dy, k=k: layers.conv_weight_grad_taps(x, dy, (k, k)))
+            row["taps_ms"] = round(1e3 * _time(taps, (x, dy), repeats), 2)
+        if cw.available():
+            native = jax.jit(lambda x, dy, k=k, s=s, p=p: cw.conv_weight_grad(x, dy, (k, k), (s, s), p))
+            row["native_ms"] = round(1e3 * _time(native, (x, dy), repeats), 2)
+            row["native_gflops_per_s"] = round(flops / row["native_ms"] / 1e6, 1)
+            row["native_speedup_vs_best_other"] = round(min(row["xla_ms"], row.get("taps_ms", 1e9)) / row["native_ms"], 2)
+        rows.append(row)
+        print(json.dumps(row), file=sys.stderr, flush=True)
+    out = {"benchmark": "conv_weight_grad", "jax": jax.__version__, "native_available": cw.available(),
+           "native_unavailable_reason": cw.unavailable_reason(), "repeats": repeats, "shapes": rows}
+    print(json.dumps(out, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
