@@ -6,11 +6,12 @@
 // ("NHWC", "HWIO", "NHWC")) gives for w. Compiled and loaded by conv_weight_grad_cpu.py; see there for why
 // (XLA:CPU's own kernel runs narrow weight gradients at 20-36 GFLOP/s, on one core).
 //
-// Work: the output rows of each image are cut into bands of `rows` rows. For one band, every tap (i, j)
-// and every tile of CT input channels x 16*NV output channels keeps its CT*NV AVX-512 accumulators in
-// registers while it walks the band's rows and columns (one 16-wide load of dy per vector, one broadcast
-// of x per input channel, CT*NV fused multiply-adds per output pixel), then adds them to the band's
-// partial sum. The band's x and dy rows stay in L2 across taps and tiles.
+// Work: the output rows of each image are cut into bands of `rows` rows (0: as many, up to 4, as keep
+// a band's x rows within about 600 KB). For one band, every tap (i, j) and every tile of CT input
+// channels x 16*NV output channels keeps its CT*NV AVX-512 accumulators in registers while it walks the
+// band's rows and columns (one 16-wide load of dy per vector, one broadcast of x per input channel,
+// CT*NV fused multiply-adds per output pixel), then adds them to the band's partial sum. The band's x
+// and dy rows stay in L2 across taps and tiles.
 //
 // Determinism: the bands are grouped into at most kParts contiguous parts; each part sums its bands in
 // order into its own buffer, and the parts are added in order at the end. Which thread runs a part
@@ -146,15 +147,16 @@ struct Job {
   Geometry g;
   const float* x;
   const float* dy;
+  float* out;                        // part 0's sum
   int64_t rows, bands_per_image, bands, parts, size;
-  std::unique_ptr<float[]> partial;  // parts x size
+  std::unique_ptr<float[]> partial;  // (parts - 1) x size: the other parts' sums
   std::atomic<int64_t> next{0};
   std::atomic<int64_t> done{0};
 };
 
 void RunParts(Job& job) {
   for (int64_t p; (p = job.next.fetch_add(1, std::memory_order_relaxed)) < job.parts;) {
-    float* acc = job.partial.get() + p * job.size;
+    float* acc = p == 0 ? job.out : job.partial.get() + (p - 1) * job.size;
     std::fill(acc, acc + job.size, 0.0f);
     const int64_t b0 = p * job.bands / job.parts, b1 = (p + 1) * job.bands / job.parts;
     for (int64_t b = b0; b < b1; ++b) {
@@ -173,7 +175,7 @@ ffi::Error WeightGrad(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> x, ffi::Buffer
     return ffi::Error::InvalidArgument("conv_weight_grad: x, dy and dw must be rank 4 (NHWC, NHWC, HWIO)");
   Geometry g{xd[0], xd[1], xd[2], xd[3], dd[1], dd[2], dd[3], wd[0], wd[1], sh, sw, ph, pw};
   if (dd[0] != g.n || wd[2] != g.ci || wd[3] != g.co || sh < 1 || sw < 1 || ph < 0 || pw < 0 ||
-      g.ho != (g.h + 2 * ph - g.kh) / sh + 1 || g.wo != (g.w + 2 * pw - g.kw) / sw + 1 || rows < 1)
+      g.ho != (g.h + 2 * ph - g.kh) / sh + 1 || g.wo != (g.w + 2 * pw - g.kw) / sw + 1 || rows < 0)
     return ffi::Error::InvalidArgument("conv_weight_grad: shapes of x, dy and dw do not form a convolution");
   float* out = dw->typed_data();
   const int64_t size = g.kh * g.kw * g.ci * g.co;
@@ -185,19 +187,23 @@ ffi::Error WeightGrad(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> x, ffi::Buffer
   job->g = g;
   job->x = x.typed_data();
   job->dy = dy.typed_data();
+  if (rows == 0) {  // a band's x rows (rows * sh + kh - sh of them) in about 600 KB of L2, 1 to 4 rows
+    const int64_t row_bytes = std::max<int64_t>(g.w * g.ci * 4, 1);
+    rows = std::clamp<int64_t>((600 * 1024 / row_bytes - (g.kh - g.sh)) / g.sh, 1, 4);
+  }
+  job->out = out;
   job->rows = rows;
   job->bands_per_image = (g.ho + rows - 1) / rows;
   job->bands = g.n * job->bands_per_image;
   job->parts = std::min(kParts, job->bands);
   job->size = size;
-  job->partial.reset(new float[job->parts * size]);
+  job->partial.reset(new float[(job->parts - 1) * size]);
   const int64_t helpers = std::min({std::max<int64_t>(pool.num_threads(), 1) - 1, threads - 1, job->parts - 1});
   for (int64_t t = 0; t < helpers; ++t) pool.Schedule([job] { RunParts(*job); });
   RunParts(*job);
   while (job->done.load(std::memory_order_acquire) < job->parts) std::this_thread::yield();
-  std::memcpy(out, job->partial.get(), size * sizeof(float));
   for (int64_t p = 1; p < job->parts; ++p) {
-    const float* src = job->partial.get() + p * size;
+    const float* src = job->partial.get() + (p - 1) * size;
     for (int64_t k = 0; k < size; ++k) out[k] += src[k];
   }
   return ffi::Error::Success();

@@ -9,15 +9,17 @@ experiments/bench_conv_grad.py``, 2026-12-15):
 =====================================  =======  =========  ===========
 weight gradient                        XLA      taps       this kernel
 =====================================  =======  =========  ===========
-3x3 64 -> 32 at 2x144x192              69 ms    65 ms      10.3 ms
-3x3 32 -> 32 at 2x144x192              39 ms    37 ms      5.4 ms
-3x3 48 -> 48 at 2x144x192              143 ms   85 ms      13.9 ms
-3x3 64 -> 48, stride 2, at 2x144x192   49 ms    -          5.2 ms
-7x7 16 -> 64, stride 2, at 2x288x384   192 ms   -          30 ms
-3x3 96 -> 96 at 2x72x96                84 ms    42 ms      25 ms
-3x3 384 -> 256 at 1x72x96              298 ms   104 ms     98 ms
-3x3 256 -> 126 at 1x72x96              128 ms   46 ms      30 ms
+3x3 64 -> 32 at 2x144x192              69 ms    80 ms      10.9 ms
+3x3 32 -> 32 at 2x144x192              36 ms    35 ms      5.6 ms
+3x3 48 -> 48 at 2x144x192              147 ms   74 ms      12.1 ms
+3x3 64 -> 48, stride 2, at 2x144x192   45 ms    -          4.3 ms
+7x7 16 -> 64, stride 2, at 2x288x384   161 ms   -          26 ms
+3x3 96 -> 96 at 2x72x96                69 ms    30 ms      11 ms
+3x3 384 -> 256 at 1x72x96              276 ms   94 ms      69 ms
+3x3 256 -> 126 at 1x72x96              131 ms   46 ms      28 ms
 =====================================  =======  =========  ===========
+
+(145-216 GFLOP/s for all but the 2-channel output layers; this machine's matmul peak is about 200.)
 
 The kernel (``conv_weight_grad.cc``, next to this file) sums in a fixed order whatever the thread
 count: the same inputs give the same bits. Its other threads are tasks on XLA's own CPU thread pool.
@@ -52,7 +54,7 @@ __all__ = ["available", "conv_weight_grad", "disabled", "library_path", "unavail
 TARGET = "ematch_jax_conv_weight_grad_f32"
 SOURCE = Path(__file__).with_name("conv_weight_grad.cc")
 FLAGS = ("-O3", "-std=c++17", "-mavx512f", "-mfma", "-shared", "-fPIC")
-ROWS = 4  # output rows per band (a band's x and dy rows stay in L2 across taps and tiles)
+ROWS = 0  # output rows per band, 0: the kernel's choice (1-4, so that a band's x rows stay in L2)
 THREADS = 16  # at most this many threads (the caller's and XLA's pool threads) per call
 
 _LOCK = threading.Lock()
