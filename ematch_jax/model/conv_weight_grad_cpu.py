@@ -25,9 +25,10 @@ The kernel (``conv_weight_grad.cc``, next to this file) sums in a fixed order wh
 count: the same inputs give the same bits. Its other threads are tasks on XLA's own CPU thread pool.
 
 Build: ``c++ -O3 -std=c++17 -mavx512f -mfma -shared -fPIC`` with jaxlib's FFI headers, into
-``$EMATCH_JAX_CACHE`` (default ``~/.cache/ematch_jax``) under a name that hashes the source, the flags
-and the jaxlib version, so a changed source or a new jaxlib builds afresh; a finished library is
-renamed into place, so concurrent first uses never load a half-written file. About 6 s, once.
+``$EMATCH_JAX_CACHE`` (default ``~/.cache/ematch_jax``; a folder under the temporary folder where
+that cannot be made) under a name that hashes the source, the flags and the jaxlib version, so a
+changed source or a new jaxlib builds afresh; a finished library is renamed into place, so
+concurrent first uses never load a half-written file. About 6 s, once.
 
 :func:`available` is False (and the callers keep XLA's own gradient) where the CPU lacks AVX-512F,
 where no compiler or header is found, where the build fails (a warning says why, once), or where the
@@ -106,7 +107,6 @@ def _build(target: Path) -> None:
     if cxx is None:
         raise RuntimeError("no C++ compiler found (set CXX, or install g++)")
     include = jax.ffi.include_dir()
-    target.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=target.stem + ".", suffix=".tmp", dir=target.parent)
     os.close(fd)
     try:
@@ -132,7 +132,13 @@ def _load():
 
     path = library_path()
     if not path.is_file():
-        _build(path)
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+        except OSError:  # no writable cache folder: a per-user one under the temporary folder
+            path = Path(tempfile.gettempdir()) / f"ematch_jax-{os.getuid()}" / path.name
+            path.parent.mkdir(parents=True, exist_ok=True)
+        if not path.is_file():
+            _build(path)
     lib = ctypes.cdll.LoadLibrary(str(path))
     jax.ffi.register_ffi_target(TARGET, jax.ffi.pycapsule(lib.EmatchConvWeightGradF32), platform="cpu")
     return lib
