@@ -13,12 +13,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import statistics
 import sys
-import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import _bench  # noqa: E402  (this folder; keeps freed host memory, imports jax)
 
 # (n, h, w, ci, co, k, stride)
 SHAPES = [
@@ -31,27 +31,12 @@ SHAPES = [
 QUICK = [(1, 24, 32, 32, 32, 3, 1), (1, 24, 32, 16, 24, 3, 2)]
 
 
-def _time(fn, args, repeats: int) -> float:
-    import jax
-
-    jax.block_until_ready(fn(*args))
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        times.append(time.perf_counter() - t)
-    return statistics.median(times)
-
-
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--quick", action="store_true")
     args = ap.parse_args(argv)
 
-    from ematch_jax.host_memory import keep_freed_memory
-
-    keep_freed_memory()
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -76,13 +61,13 @@ def main(argv=None) -> int:
 
         flops = 2.0 * k * k * ci * co * n * ho * wo
         row = {"shape": f"{k}x{k} {ci}->{co} stride {s} at {n}x{h}x{w}", "gflop": round(flops / 1e9, 3),
-               "xla_ms": round(1e3 * _time(jax.jit(xla), (x, dy), repeats), 2)}
+               "xla_ms": round(_bench.timed(jax.jit(xla), (x, dy), repeats), 2)}
         if s == 1:
             taps = jax.jit(lambda x, dy, k=k: layers.conv_weight_grad_taps(x, dy, (k, k)))
-            row["taps_ms"] = round(1e3 * _time(taps, (x, dy), repeats), 2)
+            row["taps_ms"] = round(_bench.timed(taps, (x, dy), repeats), 2)
         if cw.available():
             native = jax.jit(lambda x, dy, k=k, s=s, p=p: cw.conv_weight_grad(x, dy, (k, k), (s, s), p))
-            row["native_ms"] = round(1e3 * _time(native, (x, dy), repeats), 2)
+            row["native_ms"] = round(_bench.timed(native, (x, dy), repeats), 2)
             row["native_gflops_per_s"] = round(flops / row["native_ms"] / 1e6, 1)
             row["native_speedup_vs_best_other"] = round(min(row["xla_ms"], row.get("taps_ms", 1e9)) / row["native_ms"], 2)
         rows.append(row)

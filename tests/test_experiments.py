@@ -227,3 +227,21 @@ def test_bench_steal_fraction():
         assert 0 <= steal <= total
     else:
         assert reading is None
+
+
+def test_bench_conv_grad_quick(capsys):
+    """The weight-gradient micro-benchmark runs its smoke shapes and reports every path it timed."""
+    import json
+
+    import bench_conv_grad
+
+    assert bench_conv_grad.main(["--quick"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["benchmark"] == "conv_weight_grad" and len(out["shapes"]) == len(bench_conv_grad.QUICK)
+    for row in out["shapes"]:
+        assert row["xla_ms"] > 0 and row["gflop"] > 0
+        if out["native_available"]:
+            assert row["native_ms"] > 0 and row["native_gflops_per_s"] > 0
+        else:
+            assert out["native_unavailable_reason"]
+    assert "taps_ms" in out["shapes"][0] and "taps_ms" not in out["shapes"][1]  # stride 1, stride 2

@@ -193,8 +193,8 @@ def conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=None, r
     forward values; everything else goes to lax.
 
     - float32, where :func:`ematch_jax.model.conv_weight_grad_cpu.available` (x86-64 with AVX-512):
-      the native kernel, any stride (3x3 64 -> 32 at 2x144x192: 68 -> 19 ms, 384 -> 128 at 72x96:
-      129 -> 73 ms);
+      the native kernel, any stride (3x3 64 -> 32 at 2x144x192: 69 -> 10.9 ms; 384 -> 256 at 72x96:
+      94 ms with the per-tap GEMMs -> 69 ms);
     - otherwise, stride 1 with 'same' padding and odd kernels where :func:`taps_weight_grad_pays`:
       :func:`conv_weight_grad_taps` (3x3 384 -> 128 at 72x96: 129 -> 70 ms; 256 -> 192: 150 -> 66 ms;
       96 -> 48 at 2x72x96: 54 -> 16 ms).
