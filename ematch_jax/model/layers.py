@@ -84,9 +84,9 @@ def torch_default_bias_init(fan_in: int):
     return init
 
 
-# Weight gradients of 'same' stride-1 convolutions as one GEMM per kernel tap (CPU only, Ci * Co at
-# least this, or Co not a multiple of 32): XLA:CPU's own weight-gradient convolution runs at a third
-# of its forward speed there.
+# Weight gradients of 'same' stride-1 convolutions as one GEMM per kernel tap (CPU only, where the native
+# kernel of conv_weight_grad_cpu does not apply, e.g. float64; Ci * Co at least this, or Co not a multiple
+# of 32): XLA:CPU's own weight-gradient convolution runs at a third of its forward speed there.
 GEMM_WEIGHT_GRAD_MIN_CHANNELS = 4096
 
 
