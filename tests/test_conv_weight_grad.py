@@ -41,6 +41,10 @@ GEOMETRIES = [
     (1, 5, 7, 3, 130, (1, 3), (1, 2), ((0, 0), (1, 1))),
     (3, 10, 8, 64, 32, (3, 3), (1, 1), ((1, 1), (1, 1))),
     (1, 4, 4, 13, 2, (3, 3), (2, 2), ((1, 1), (1, 1))),
+    # 1x1: the attention's dense layers (bands sized by dy too), the stride-2 shortcut
+    (2, 6, 9, 20, 70, (1, 1), (1, 1), ((0, 0), (0, 0))),
+    (1, 3, 40, 24, 1030, (1, 1), (1, 1), ((0, 0), (0, 0))),
+    (1, 9, 11, 17, 40, (1, 1), (2, 2), ((0, 0), (0, 0))),
 ]
 
 
@@ -111,6 +115,41 @@ def test_layers_route_float32_weight_gradients_to_the_kernel():
         text = _custom_calls(lambda x, w: jax.grad(lambda w_: jnp.sum(layers.conv_general_dilated(
             x, w_, (1, 1), ((1, 1), (1, 1)), dimension_numbers=dn) ** 2))(w), x64, w64)
         assert cw.TARGET not in text
+
+
+def test_layers_route_1x1_convolutions_and_dense_layers_to_the_kernel():
+    """1x1 convolutions (stride 1 and 2) and ``layers.dot_general`` on NHWC features (what the attention's
+    ``nnx.Linear`` layers call) take the kernel's weight gradient: XLA's forward and input gradient bits,
+    its weight gradient to float tolerance; other operands (not NHWC, float64) go to lax unchanged."""
+    _need_kernel()
+    rng = np.random.default_rng(2)
+    x = jnp.asarray(rng.normal(size=(2, 7, 10, 24)), jnp.float32)
+    w1 = jnp.asarray(rng.normal(size=(1, 1, 24, 40)) / 5, jnp.float32)
+    dn = jax.lax.conv_dimension_numbers(x.shape, w1.shape, ("NHWC", "HWIO", "NHWC"))
+    cases = [(lambda x, w, s=s: layers.conv_general_dilated(x, w, s, ((0, 0), (0, 0)), dimension_numbers=dn),
+              lambda x, w, s=s: jax.lax.conv_general_dilated(x, w, s, ((0, 0), (0, 0)), dimension_numbers=dn),
+              w1) for s in ((1, 1), (2, 2))]
+    dims = (((3,), (0,)), ((), ()))
+    cases.append((lambda x, w: layers.dot_general(x, w, dims), lambda x, w: jax.lax.dot_general(x, w, dims),
+                  w1[0, 0]))
+    for ours, ref, w in cases:
+        out, vjp = jax.vjp(ours, x, w)
+        dy = jnp.asarray(rng.normal(size=out.shape), jnp.float32)
+        (gx, gw), (rout, rvjp) = vjp(dy), jax.vjp(ref, x, w)
+        rx, rw = rvjp(dy)
+        np.testing.assert_array_equal(out, rout)
+        np.testing.assert_array_equal(gx, rx)
+        np.testing.assert_allclose(gw, rw, atol=1e-4, rtol=1e-5)
+        assert cw.TARGET in _custom_calls(lambda x, w: jax.grad(lambda w_: jnp.sum(ours(x, w_) ** 2))(w), x, w)
+    # a (B, L, C) operand is not NHWC, float64 is not the kernel's: lax's own program
+    x3 = x.reshape(2, 70, 24)
+    dims3 = (((2,), (0,)), ((), ()))
+    assert cw.TARGET not in _custom_calls(
+        lambda x, w: jax.grad(lambda w_: jnp.sum(layers.dot_general(x, w_, dims3) ** 2))(w), x3, w1[0, 0])
+    with jax.enable_x64(True):
+        x64, w64 = jnp.asarray(x, jnp.float64), jnp.asarray(w1[0, 0], jnp.float64)
+        assert cw.TARGET not in _custom_calls(
+            lambda x, w: jax.grad(lambda w_: jnp.sum(layers.dot_general(x, w_, dims) ** 2))(w), x64, w64)
 
 
 def test_disabled_by_environment_falls_back_to_xla():

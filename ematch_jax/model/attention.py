@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from ematch_jax.model.layers import call_pure, xavier_init
+from ematch_jax.model.layers import call_pure, dot_general, xavier_init
 
 
 #: Query rows per chunk of :func:`full_attention` on CPU (``None`` or 0: never chunk). Both views'
@@ -163,7 +163,8 @@ class MLP(nnx.Module):
     """``fc2(gelu(fc1(x)))``, no biases, exact erf GELU: ``(..., 2C)`` -> ``(..., C)``."""
 
     def __init__(self, in_dim: int, hidden: int, out_dim: int, *, dtype, rngs):
-        kw = dict(use_bias=False, dtype=dtype, param_dtype=jnp.float32, kernel_init=xavier_init(), rngs=rngs)
+        kw = dict(use_bias=False, dtype=dtype, param_dtype=jnp.float32, kernel_init=xavier_init(),
+                  dot_general=dot_general, rngs=rngs)
         self.fc1 = nnx.Linear(in_dim, hidden, **kw)
         self.fc2 = nnx.Linear(hidden, out_dim, **kw)
 
@@ -176,7 +177,8 @@ class TransformerLayer(nnx.Module):
     ``m = LN2(mlp(cat[s, m]))``; returns ``s + m``. ``source, target (B, H, W, C)``."""
 
     def __init__(self, dim: int, *, ffn: bool, ffn_expansion: int = 4, dtype=jnp.float32, rngs: nnx.Rngs):
-        kw = dict(use_bias=False, dtype=dtype, param_dtype=jnp.float32, kernel_init=xavier_init(), rngs=rngs)
+        kw = dict(use_bias=False, dtype=dtype, param_dtype=jnp.float32, kernel_init=xavier_init(),
+                  dot_general=dot_general, rngs=rngs)
         self.q_proj = nnx.Linear(dim, dim, **kw)
         self.k_proj = nnx.Linear(dim, dim, **kw)
         self.v_proj = nnx.Linear(dim, dim, **kw)

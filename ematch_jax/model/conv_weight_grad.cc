@@ -185,9 +185,13 @@ ffi::Error WeightGrad(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> x, ffi::Buffer
   job->g = g;
   job->x = x.typed_data();
   job->dy = dy.typed_data();
-  if (rows == 0) {  // a band's x rows (rows * sh + kh - sh of them) in about 600 KB of L2, 1 to 4 rows
-    const int64_t row_bytes = std::max<int64_t>(g.w * g.ci * 4, 1);
-    rows = std::clamp<int64_t>((600 * 1024 / row_bytes - (g.kh - g.sh)) / g.sh, 1, 4);
+  if (rows == 0) {
+    // A band's x rows (rows * sh + kh - sh of them) in about 600 KB of L2, 1 to 4 rows; for 1x1 kernels
+    // its dy rows too (each tile streams both once; 1x1 256 -> 1024 at 2x72x96: 166 -> 250 GFLOP/s).
+    // Counting dy for larger kernels measured no better (3x3 384 -> 256 at 72x96: 40 -> 46 ms).
+    const int64_t x_row = g.w * g.ci * 4, dy_row = g.kh * g.kw == 1 ? g.wo * g.co * 4 : 0;
+    rows = std::clamp<int64_t>((600 * 1024 - (g.kh - g.sh) * x_row) / std::max<int64_t>(g.sh * x_row + dy_row, 1),
+                               1, 4);
   }
   job->out = out;
   job->rows = rows;

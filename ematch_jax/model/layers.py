@@ -189,13 +189,14 @@ _conv_native_grad.defvjp(_conv_native_fwd, _conv_native_bwd)
 def conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=None, rhs_dilation=None,
                          dimension_numbers=None, feature_group_count=1, precision=None, **kwargs):
     """``lax.conv_general_dilated`` (the signature ``nnx.Conv`` calls) with faster weight gradients on
-    CPU for NHWC convolutions with explicit symmetric padding and a kernel larger than 1x1. Same
-    forward values; everything else goes to lax.
+    CPU for NHWC convolutions with explicit padding. Same forward values; everything else goes to lax.
 
-    - float32, where :func:`ematch_jax.model.conv_weight_grad_cpu.available` (x86-64 with AVX-512):
-      the native kernel, any stride (3x3 64 -> 32 at 2x144x192: 69 -> 10.9 ms; 384 -> 256 at 72x96:
-      94 ms with the per-tap GEMMs -> 69 ms);
-    - otherwise, stride 1 with 'same' padding and odd kernels where :func:`taps_weight_grad_pays`:
+    - float32 with symmetric padding, where :func:`ematch_jax.model.conv_weight_grad_cpu.available`
+      (x86-64 with AVX-512): the native kernel, any kernel size and stride (3x3 64 -> 32 at 2x144x192:
+      69 -> 10.9 ms; 384 -> 256 at 72x96: 94 ms with the per-tap GEMMs -> 69 ms; the 1x1 convolutions
+      too: the paper model's flow train step 7.17 -> 6.86 s);
+    - otherwise, stride 1 with 'same' padding and odd kernels larger than 1x1 where
+      :func:`taps_weight_grad_pays`:
       :func:`conv_weight_grad_taps` (3x3 384 -> 128 at 72x96: 129 -> 70 ms; 256 -> 192: 150 -> 66 ms;
       96 -> 48 at 2x72x96: 54 -> 16 ms).
     """
@@ -206,12 +207,12 @@ def conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=None, r
     pads = tuple(tuple(int(q) for q in p) for p in padding) if explicit else ()
     plain = (
         nhwc and not kwargs.get("preferred_element_type") and kwargs.get("out_sharding") is None
-        and feature_group_count == 1 and explicit and kh * kw > 1
+        and feature_group_count == 1 and explicit
         and tuple(lhs_dilation or (1, 1)) == (1, 1) and tuple(rhs_dilation or (1, 1)) == (1, 1)
         and jax.default_backend() == "cpu")
     strides = tuple(int(s) for s in window_strides)
-    taps = (plain and strides == (1, 1) and kh % 2 == 1 and kw % 2 == 1 and taps_weight_grad_pays(ci, co)
-            and pads == ((kh // 2, kh // 2), (kw // 2, kw // 2)))
+    taps = (plain and kh * kw > 1 and strides == (1, 1) and kh % 2 == 1 and kw % 2 == 1
+            and taps_weight_grad_pays(ci, co) and pads == ((kh // 2, kh // 2), (kw // 2, kw // 2)))
     if (plain and lhs.dtype == jnp.float32 and rhs.dtype == jnp.float32 and all(a == b for a, b in pads)
             and conv_weight_grad_cpu.available()):
         return _conv_native_grad(lhs, rhs, strides, pads, precision)
@@ -221,6 +222,46 @@ def conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=None, r
                                         rhs_dilation=rhs_dilation, dimension_numbers=dimension_numbers,
                                         feature_group_count=feature_group_count, precision=precision,
                                         **kwargs)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
+def _dense_native_grad(x, w, precision):
+    return _dense(x, w, precision)
+
+
+def _dense(x, w, precision):
+    return jax.lax.dot_general(x, w, (((x.ndim - 1,), (0,)), ((), ())), precision=precision)
+
+
+def _dense_native_fwd(x, w, precision):
+    return _dense(x, w, precision), (x, w)
+
+
+def _dense_native_bwd(precision, res, g):
+    x, w = res
+    dx = jax.vjp(lambda x_: _dense(x_, w, precision), x)[1](g)[0]
+    dw = conv_weight_grad_cpu.conv_weight_grad(x, g.astype(x.dtype), (1, 1), (1, 1), ((0, 0), (0, 0)))
+    return dx, dw[0, 0].astype(w.dtype)
+
+
+_dense_native_grad.defvjp(_dense_native_fwd, _dense_native_bwd)
+
+
+def dot_general(lhs, rhs, dimension_numbers, precision=None, preferred_element_type=None, **kwargs):
+    """``lax.dot_general`` (the signature ``nnx.Linear`` calls) whose weight gradient, for a float32
+    NHWC ``lhs (N, H, W, Ci)`` times ``rhs (Ci, Co)`` on CPU, is the native kernel of
+    :mod:`conv_weight_grad_cpu` as a 1x1 convolution. XLA:CPU otherwise transposes both operands
+    for ``x^T dy`` (the attention's projections and FFN at 2x72x96: one 7 MB copy each) and runs
+    128 -> 128 at 83 GFLOP/s (native: 220-270). Same forward values; everything else goes to lax.
+    """
+    dims = tuple(tuple(tuple(int(i) for i in axes) for axes in pair) for pair in dimension_numbers)
+    if (lhs.ndim == 4 and rhs.ndim == 2 and dims == (((3,), (0,)), ((), ()))
+            and preferred_element_type is None and kwargs.get("out_sharding") is None
+            and lhs.dtype == jnp.float32 and rhs.dtype == jnp.float32 and jax.default_backend() == "cpu"
+            and conv_weight_grad_cpu.available()):
+        return _dense_native_grad(lhs, rhs, precision)
+    return jax.lax.dot_general(lhs, rhs, dimension_numbers, precision=precision,
+                               preferred_element_type=preferred_element_type, **kwargs)
 
 
 def conv(in_ch: int, out_ch: int, kernel: int, *, stride: int = 1, padding: int | None = None,
