@@ -12,26 +12,72 @@ bilinear weights, which is exactly how the release's bilinear sampling of the vo
 them. The ``(HW)^2`` volume is never built: memory is ``O(B H W (2r+2)^2)`` plus, depending on
 ``method``, a bounded number of gathered feature maps.
 
+On CPU in float32 the integer correlations come from a native kernel
+(``ematch_jax/native/local_correlation.cc``, forward and backward): XLA gathers one feature map per
+neighbour, 115 ms for a 120x160x128 lookup with r = 4 on 2 cores, where the kernel takes 9.6 ms
+(``python experiments/bench_correlation.py``).
+
 ``all_pairs_correlation`` and ``lookup_from_volume`` are naive references (the release's
 algorithm, quadratic memory) for tests on tiny shapes only.
 """
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ematch_jax import native
 from ematch_jax.warp import bilinear_sample, coordinate_dtype
 
 __all__ = ["local_correlation_lookup", "all_pairs_correlation", "lookup_from_volume", "release_scale", "METHODS"]
 
-METHODS = ("taps", "rows")
+METHODS = ("auto", "native", "taps", "rows")
+NATIVE_TARGET = "ematch_jax_local_correlation_f32"
+NATIVE_BWD_TARGET = "ematch_jax_local_correlation_bwd_f32"
+NATIVE_MAX_CHANNELS = 256
+NATIVE_THREADS = 16  # at most this many threads (the caller's and XLA's pool threads) per call
 
 
 def release_scale(c: int, dtype) -> jax.Array:
     """The release's ``CorrBlock`` divisor ``torch.sqrt(torch.tensor(C).float())``: sqrt(C)
     rounded to float32 (also in a float64 run), as a ``dtype`` scalar."""
     return jnp.asarray(np.sqrt(np.float32(c)), dtype)
+
+
+def native_applies(f0: jax.Array) -> bool:
+    """Whether ``method='auto'`` takes the native kernel for features like ``f0``: on CPU, float32,
+    at most :data:`NATIVE_MAX_CHANNELS` channels, where :func:`ematch_jax.native.available`."""
+    return (f0.dtype == jnp.float32 and f0.shape[-1] <= NATIVE_MAX_CHANNELS and jax.default_backend() == "cpu"
+            and native.available())
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(3, 4))
+def _native_windows(q, flat, base, wp: int, n: int):
+    """``out[p, a, b] = q[p] . flat[base[p] + b * wp + a]``: ``q (P, C)``, ``flat (R, C)``, ``base (P,)``
+    int32 -> ``(P, n, n)`` (the native kernel; the windows must lie inside ``flat``)."""
+    if not native.available():
+        raise RuntimeError(f"ematch_jax/correlation.py: native kernels not available ({native.unavailable_reason()})")
+    call = jax.ffi.ffi_call(NATIVE_TARGET, jax.ShapeDtypeStruct((q.shape[0], n, n), q.dtype),
+                            vmap_method="sequential")
+    return call(q, flat, base, wp=np.int64(wp), threads=np.int64(NATIVE_THREADS))
+
+
+def _native_windows_fwd(q, flat, base, wp, n):
+    return _native_windows(q, flat, base, wp, n), (q, flat, base)
+
+
+def _native_windows_bwd(wp, n, res, g):
+    q, flat, base = res
+    call = jax.ffi.ffi_call(NATIVE_BWD_TARGET, (jax.ShapeDtypeStruct(q.shape, q.dtype),
+                                                jax.ShapeDtypeStruct(flat.shape, flat.dtype)),
+                            vmap_method="sequential")
+    dq, dflat = call(g.astype(q.dtype), q, flat, base, wp=np.int64(wp), threads=np.int64(NATIVE_THREADS))
+    return dq, dflat, None
+
+
+_native_windows.defvjp(_native_windows_fwd, _native_windows_bwd)
 
 
 def _integer_correlations(f0, f1, x0, y0, radius: int, method: str, unroll: int = 1):
@@ -59,7 +105,10 @@ def _integer_correlations(f0, f1, x0, y0, radius: int, method: str, unroll: int 
     # A sequential loop (lax.map) over the offsets keeps one gathered block alive at a time (XLA
     # would otherwise schedule all gathers first), and jax.checkpoint makes the backward pass
     # recompute each block instead of saving it: memory stays O(one block) in training too.
-    if method == "rows":
+    if method == "native":
+        # One kernel call: every pixel's (2r+2)^2 window, forward and backward (see the module docstring).
+        corr = _native_windows(q, flat, base, wp, n)                                       # (BHW, a, b)
+    elif method == "rows":
         # One step per x offset a: gather the 2r+2 taps below it, contract with f0 (block: 2r+2
         # feature maps).
         dy = jnp.arange(n, dtype=jnp.int32) * wp
@@ -87,7 +136,7 @@ def _integer_correlations(f0, f1, x0, y0, radius: int, method: str, unroll: int 
 
 
 def local_correlation_lookup(f0: jax.Array, f1: jax.Array, coords: jax.Array, radius: int = 4,
-                             *, method: str = "taps", unroll: int = 1) -> jax.Array:
+                             *, method: str = "auto", unroll: int = 1) -> jax.Array:
     """Bilinear lookup of the all-pairs correlation around ``coords``, without building it.
 
     Args:
@@ -95,10 +144,12 @@ def local_correlation_lookup(f0: jax.Array, f1: jax.Array, coords: jax.Array, ra
       f1: ``(B, H, W, C)`` target feature.
       coords: ``(B, H, W, 2)`` pixel coordinates ``(x, y)`` into ``f1`` (``coords0 + flow``).
       radius: ``r``; ``(2r+1)^2`` channels (81 for the release's r = 4).
-      method: ``'taps'`` (default: a loop over the (2r+2)^2 integer neighbours, one gathered
-        feature map at a time) or ``'rows'`` (a loop over the 2r+2 x offsets, 2r+2 taps per
-        step); the same numbers, different speed (``experiments/bench_correlation.py``: on CPU,
-        120x160x128, r = 4, 'taps' is ~2x faster and needs ~4x less memory).
+      method: ``'auto'`` (default: ``'native'`` where :func:`native_applies`, else ``'taps'``),
+        ``'native'`` (the CPU kernel, float32), ``'taps'`` (a loop over the (2r+2)^2 integer
+        neighbours, one gathered feature map at a time) or ``'rows'`` (a loop over the 2r+2 x
+        offsets, 2r+2 taps per step); the same numbers up to float32 summation order, different
+        speed (``experiments/bench_correlation.py``: on CPU, 120x160x128, r = 4, 'taps' is ~2x
+        faster than 'rows' and needs ~4x less memory; 'native' is ~12x faster than 'taps').
       unroll: ``'taps'`` only: taps per loop trip (``lax.scan(unroll=...)``); more trips cost
         loop overhead on GPUs, more taps per trip cost memory (one feature map each).
 
@@ -114,6 +165,13 @@ def local_correlation_lookup(f0: jax.Array, f1: jax.Array, coords: jax.Array, ra
     r = int(radius)
     if r < 0:
         raise ValueError(f"local_correlation_lookup: radius must be >= 0, got {radius}")
+    if method == "auto":
+        method = "native" if native_applies(f0) else "taps"
+    elif method == "native" and not native_applies(f0):
+        raise ValueError(f"local_correlation_lookup: method 'native' needs float32 features of at most "
+                         f"{NATIVE_MAX_CHANNELS} channels on CPU with the native kernels available "
+                         f"({native.unavailable_reason() or 'they are'}); got {f0.dtype} {f0.shape} on "
+                         f"{jax.default_backend()}")
     coords = coords.astype(coordinate_dtype(coords.dtype, f0.dtype))   # at least float32
     x = coords[..., 0]
     y = coords[..., 1]

@@ -20,7 +20,9 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from ematch_jax.correlation import METHODS, all_pairs_correlation, local_correlation_lookup, lookup_from_volume  # noqa: E402
+from ematch_jax import native  # noqa: E402
+from ematch_jax.correlation import (METHODS, all_pairs_correlation, local_correlation_lookup,  # noqa: E402
+                                    lookup_from_volume, native_applies)
 
 
 from _bench import temp_mib, timed  # noqa: E402
@@ -34,8 +36,9 @@ def main():
     p.add_argument("--channels", type=int, default=128)
     p.add_argument("--radius", type=int, default=4)
     p.add_argument("--repeat", type=int, default=5)
-    p.add_argument("--variants", default=",".join(METHODS) + ",taps:10,volume",
-                   help="comma-separated: taps, rows, taps:<unroll>, volume (the release's all-pairs volume)")
+    p.add_argument("--variants", default=",".join(m for m in METHODS if m != "auto") + ",taps:10,volume",
+                   help="comma-separated: native, taps, rows, taps:<unroll>, volume (the release's all-pairs "
+                        "volume); native is skipped where the native kernels are unavailable")
     p.add_argument("--no-backward", action="store_true")
     a = p.parse_args()
     rng = np.random.default_rng(0)
@@ -45,10 +48,14 @@ def main():
     grid = np.stack(np.meshgrid(np.arange(a.width), np.arange(a.height), indexing="xy"), -1)
     coords = jnp.asarray(grid[None] + rng.normal(scale=3.0, size=(a.batch, a.height, a.width, 2)), jnp.float32)
     for v in a.variants.split(","):
+        if v == "native" and not native_applies(f0):
+            print(json.dumps({"variant": v, "skipped": f"native kernels unavailable: {native.unavailable_reason()}"}))
+            continue
         if v == "volume":
             look = lambda x, y, c: lookup_from_volume(all_pairs_correlation(x, y), c, a.radius)
         elif ":" in v:          # taps:<unroll>
-            look = lambda x, y, c, u=int(v.split(":")[1]): local_correlation_lookup(x, y, c, a.radius, unroll=u)
+            look = lambda x, y, c, u=int(v.split(":")[1]): local_correlation_lookup(x, y, c, a.radius, method="taps",
+                                                                                         unroll=u)
         else:
             look = lambda x, y, c, v=v: local_correlation_lookup(x, y, c, a.radius, method=v)
         fwd = jax.jit(look)

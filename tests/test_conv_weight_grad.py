@@ -9,6 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from ematch_jax import native
 from ematch_jax.model import conv_weight_grad_cpu as cw
 from ematch_jax.model import layers
 
@@ -18,7 +19,7 @@ def _need_kernel():
         return
     reason = f"native weight-gradient kernel unavailable: {cw.unavailable_reason()}"
     # CI runs on x86-64 machines with AVX-512 and g++: there the kernel must build
-    if os.environ.get("CI") == "true" and cw._cpu_has_avx512f() and os.environ.get("EMATCH_JAX_NATIVE", "1") != "0":
+    if os.environ.get("CI") == "true" and native._cpu_has_avx512f() and os.environ.get("EMATCH_JAX_NATIVE", "1") != "0":
         pytest.fail(reason)
     pytest.skip(reason)
 
@@ -171,11 +172,11 @@ def test_disabled_by_environment_falls_back_to_xla():
 
 def test_build_failure_is_reported_not_raised(tmp_path, monkeypatch):
     """A compiler that fails leaves the kernel unavailable with the reason, and a warning, not an error."""
-    monkeypatch.setattr(cw, "_STATE", {})
+    monkeypatch.setattr(native, "_STATE", {})
     monkeypatch.setenv("EMATCH_JAX_CACHE", str(tmp_path / "cache"))
     monkeypatch.setenv("CXX", "false")
-    monkeypatch.setattr(cw, "_cpu_has_avx512f", lambda: True)
-    monkeypatch.setattr(cw, "_compiler", lambda: "/bin/false")
+    monkeypatch.setattr(native, "_cpu_has_avx512f", lambda: True)
+    monkeypatch.setattr(native, "_compiler", lambda: "/bin/false")
     with pytest.warns(RuntimeWarning, match="not used"):
         assert not cw.available()
     assert "failed" in cw.unavailable_reason()

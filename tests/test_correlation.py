@@ -1,4 +1,6 @@
 """On-the-fly correlation lookup == sampling the all-pairs volume (the release's CorrBlock)."""
+import os
+
 import chex
 import jax
 import jax.numpy as jnp
@@ -6,6 +8,8 @@ import numpy as np
 import pytest
 from jax.test_util import check_grads
 
+from ematch_jax import correlation as corr_mod
+from ematch_jax import native
 from ematch_jax.correlation import METHODS, all_pairs_correlation, local_correlation_lookup, lookup_from_volume
 from ematch_jax.warp import bilinear_sample
 
@@ -28,7 +32,7 @@ def inputs(b=2, h=4, w=5, c=3, seed=0, spread=7.0, special=True):
     return f0, f1, coords
 
 
-@pytest.mark.parametrize("method,unroll", [(m, 1) for m in METHODS] + [("taps", 5)])
+@pytest.mark.parametrize("method,unroll", [(m, 1) for m in METHODS if m != "native"] + [("taps", 5)])
 def test_lookup_equals_volume_lookup(method, unroll):
     f0, f1, coords = inputs()
     with jax.enable_x64(True):
@@ -94,3 +98,71 @@ def test_lookup_gradients():
         loss = lambda f: jax.jit(jax.grad(lambda *a: jnp.sum(jnp.cos(f(*a))), argnums=(0, 1, 2)))
         for g, want in zip(loss(fn)(*args), loss(ref)(*args)):
             np.testing.assert_allclose(g, want, atol=1e-12)
+
+
+def _need_native():
+    if native.available():
+        return
+    reason = f"native kernels unavailable: {native.unavailable_reason()}"
+    if os.environ.get("CI") == "true" and native._cpu_has_avx512f() and os.environ.get("EMATCH_JAX_NATIVE", "1") != "0":
+        pytest.fail(reason)  # CI's x86-64 machines have AVX-512 and g++: there the kernels must build
+    pytest.skip(reason)
+
+
+@pytest.mark.parametrize("shape,radius", [((2, 4, 5, 3), 2), ((1, 6, 7, 20), 4), ((1, 5, 9, 128), 4),
+                                          ((1, 3, 4, 256), 1)])
+def test_native_lookup_equals_volume_lookup_float32(shape, radius):
+    """The CPU kernel: the float64 volume lookup to float32 rounding, the taps loop's values, the same bits
+    on every call, and what 'auto' picks in float32 (not in float64)."""
+    _need_native()
+    b, h, w, c = shape
+    f0, f1, coords = inputs(b=b, h=h, w=w, c=c, seed=4)
+    a0, a1, co = (jnp.asarray(t, jnp.float32) for t in (f0, f1, coords))
+    out = lookup(a0, a1, co, radius=radius, method="native")
+    chex.assert_shape(out, (b, h, w, (2 * radius + 1) ** 2))
+    chex.assert_type(out, jnp.float32)
+    with jax.enable_x64(True):
+        ref = volume_lookup(jnp.asarray(f0), jnp.asarray(f1), jnp.asarray(co, jnp.float64), radius)
+    np.testing.assert_allclose(out, ref, atol=2e-6 * np.sqrt(c), rtol=1e-5)
+    np.testing.assert_allclose(out, lookup(a0, a1, co, radius=radius, method="taps"), atol=2e-6 * np.sqrt(c), rtol=1e-5)
+    np.testing.assert_array_equal(out, lookup(a0, a1, co, radius=radius, method="native"))
+    np.testing.assert_array_equal(out[0, 0, 3], 0.0)
+    text = lambda *a: jax.jit(lambda *b: local_correlation_lookup(*b)).lower(*a).as_text()  # noqa: E731 (fresh trace)
+    assert corr_mod.NATIVE_TARGET in text(a0, a1, co)
+    with native.disabled():
+        assert corr_mod.NATIVE_TARGET not in text(a0, a1, co)
+    with jax.enable_x64(True):
+        assert corr_mod.NATIVE_TARGET not in text(jnp.asarray(f0), jnp.asarray(f1), jnp.asarray(coords))
+
+
+def test_native_lookup_gradients_equal_taps():
+    """The kernel's backward pass (df0 by windows, df1 by scatter into per-part copies) against XLA's
+    gradients of the taps loop, for f0, f1 and the coordinates; deterministic."""
+    _need_native()
+    f0, f1, coords = inputs(b=2, h=5, w=6, c=20, seed=5, spread=2.0)
+    args = tuple(jnp.asarray(t, jnp.float32) for t in (f0, f1, coords))
+    grads = lambda m: jax.jit(jax.grad(  # noqa: E731
+        lambda *a: jnp.sum(jnp.cos(local_correlation_lookup(*a, radius=2, method=m))), argnums=(0, 1, 2)))(*args)
+    ours, ref = grads("native"), grads("taps")
+    for g, want in zip(ours, ref):
+        chex.assert_type(g, jnp.float32)
+        np.testing.assert_allclose(g, want, atol=1e-5, rtol=1e-5)
+    for g, again in zip(ours, grads("native")):
+        np.testing.assert_array_equal(g, again)
+
+
+def test_native_kernel_errors():
+    """A window outside the padded map is an error from the kernel (never a read out of bounds);
+    method='native' where it cannot run says why."""
+    _need_native()
+    q = jnp.ones((3, 8), jnp.float32)
+    flat = jnp.ones((40, 8), jnp.float32)
+    bad = jnp.asarray([0, 1, 30], jnp.int32)  # 30 + (n - 1) * wp + n - 1 >= 40
+    with pytest.raises(Exception, match="outside"):
+        jax.block_until_ready(corr_mod._native_windows(q, flat, bad, 6, 3))
+    ok = corr_mod._native_windows(q, flat, jnp.asarray([0, 1, 2], jnp.int32), 6, 3)
+    np.testing.assert_array_equal(ok, 8.0)
+    with jax.enable_x64(True):
+        f = jnp.zeros((1, 2, 3, 4))
+        with pytest.raises(ValueError, match="native"):
+            local_correlation_lookup(f, f, jnp.zeros((1, 2, 3, 2)), method="native")

@@ -3,8 +3,9 @@
 //   dw[i, j, c, o] = sum_{n, ho, wo} x[n, sh*ho + i - ph, sw*wo + j - pw, c] * dy[n, ho, wo, o]
 //
 // (zero outside x), i.e. what jax.vjp of lax.conv_general_dilated(x, w, (sh, sw), ((ph, ph), (pw, pw)),
-// ("NHWC", "HWIO", "NHWC")) gives for w. Compiled and loaded by conv_weight_grad_cpu.py; see there for why
-// (XLA:CPU's own kernel runs narrow weight gradients at 20-36 GFLOP/s, on one core).
+// ("NHWC", "HWIO", "NHWC")) gives for w. Built and loaded by ematch_jax/native/__init__.py; called from
+// ematch_jax/model/conv_weight_grad_cpu.py, which says why (XLA:CPU's own kernel runs narrow weight
+// gradients at 20-36 GFLOP/s, on one core).
 //
 // Work: the output rows of each image are cut into bands of `rows` rows (0: as many, up to 4, as keep
 // a band's x rows within about 600 KB). For one band, every tap (i, j) and every tile of CT input

@@ -1,0 +1,170 @@
+"""Native CPU kernels for XLA's typed FFI (``jax.ffi``): small C++ sources (AVX-512) next to this file,
+compiled on first use with the machine's C++ compiler into one shared library.
+
+=========================  ===============================================  ==========================================
+source                     handler, registered as                           called from
+=========================  ===============================================  ==========================================
+``conv_weight_grad.cc``    ``EmatchConvWeightGradF32``,                     :mod:`ematch_jax.model.conv_weight_grad_cpu`
+                           ``ematch_jax_conv_weight_grad_f32``
+``local_correlation.cc``   ``EmatchLocalCorrelationF32`` and its backward,  :mod:`ematch_jax.correlation`
+                           ``ematch_jax_local_correlation_f32`` (``_bwd``)
+=========================  ===============================================  ==========================================
+
+Build: ``c++ -O3 -std=c++17 -mavx512f -mfma -shared -fPIC`` with jaxlib's FFI headers, into
+``$EMATCH_JAX_CACHE`` (default ``~/.cache/ematch_jax``; a folder under the temporary folder where
+that cannot be made) under a name that hashes the sources, the flags and the jaxlib version, so a
+changed source or a new jaxlib builds afresh; a finished library is renamed into place, so
+concurrent first uses never load a half-written file. About 10 s, once.
+
+:func:`available` is False (and the callers keep XLA's own programs) where the CPU lacks AVX-512F,
+where no compiler or header is found, where the build fails (a warning says why, once), or where the
+environment sets ``EMATCH_JAX_NATIVE=0``. Every kernel sums in a fixed order whatever the thread
+count (the same inputs give the same bits); its other threads are tasks on XLA's own CPU thread pool.
+"""
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import hashlib
+import os
+import platform
+import shutil
+import subprocess
+import tempfile
+import threading
+import warnings
+from pathlib import Path
+
+__all__ = ["available", "disabled", "library_path", "unavailable_reason", "SOURCES", "TARGETS"]
+
+SOURCES = tuple(Path(__file__).with_name(name) for name in ("conv_weight_grad.cc", "local_correlation.cc"))
+#: FFI target name -> the library's handler symbol
+TARGETS = {
+    "ematch_jax_conv_weight_grad_f32": "EmatchConvWeightGradF32",
+    "ematch_jax_local_correlation_f32": "EmatchLocalCorrelationF32",
+    "ematch_jax_local_correlation_bwd_f32": "EmatchLocalCorrelationBwdF32",
+}
+FLAGS = ("-O3", "-std=c++17", "-mavx512f", "-mfma", "-shared", "-fPIC")
+
+_LOCK = threading.Lock()
+_STATE: dict = {}  # "lib": the loaded library, "error": why it is unavailable
+_DISABLED = threading.local()  # .depth > 0 inside `with disabled():`
+
+
+def _cpu_has_avx512f() -> bool:
+    if platform.machine().lower() not in ("x86_64", "amd64"):
+        return False
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as f:
+            for line in f:
+                if line.startswith("flags"):
+                    return "avx512f" in line.split()
+    except OSError:
+        return False
+    return False
+
+
+def _cache_dir() -> Path:
+    root = os.environ.get("EMATCH_JAX_CACHE") or os.path.join(
+        os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache"), "ematch_jax")
+    return Path(root)
+
+
+def _compiler() -> str | None:
+    for name in (os.environ.get("CXX"), "c++", "g++", "clang++"):
+        found = shutil.which(name) if name else None
+        if found:
+            return found
+    return None
+
+
+def library_path() -> Path:
+    """Where the compiled library for these sources, these flags and this jaxlib lives (built or not)."""
+    import jaxlib
+
+    digest = hashlib.sha256()
+    for source in SOURCES:
+        digest.update(source.name.encode())
+        digest.update(source.read_bytes())
+    digest.update(" ".join(FLAGS).encode())
+    digest.update(getattr(jaxlib, "__version__", "?").encode())
+    return _cache_dir() / f"ematch_native-{digest.hexdigest()[:16]}.so"
+
+
+def _build(target: Path) -> None:
+    import jax.ffi
+
+    cxx = _compiler()
+    if cxx is None:
+        raise RuntimeError("no C++ compiler found (set CXX, or install g++)")
+    include = jax.ffi.include_dir()
+    fd, tmp = tempfile.mkstemp(prefix=target.stem + ".", suffix=".tmp", dir=target.parent)
+    os.close(fd)
+    try:
+        cmd = [cxx, *FLAGS, "-I", include, *map(str, SOURCES), "-o", tmp]
+        done = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+        if done.returncode != 0:
+            raise RuntimeError(f"{' '.join(cmd)} failed ({done.returncode}):\n{done.stderr[-2000:]}")
+        os.replace(tmp, target)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def _load():
+    """The loaded library, with its handlers registered as :data:`TARGETS`; raises why not."""
+    if os.environ.get("EMATCH_JAX_NATIVE", "1") == "0":
+        raise RuntimeError("disabled by EMATCH_JAX_NATIVE=0")
+    if not _cpu_has_avx512f():
+        raise RuntimeError("this CPU has no AVX-512F")
+    for source in SOURCES:
+        if not source.is_file():
+            raise RuntimeError(f"{source} is missing")
+    import jax
+
+    path = library_path()
+    if not path.is_file():
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+        except OSError:  # no writable cache folder: a per-user one under the temporary folder
+            path = Path(tempfile.gettempdir()) / f"ematch_jax-{os.getuid()}" / path.name
+            path.parent.mkdir(parents=True, exist_ok=True)
+        if not path.is_file():
+            _build(path)
+    lib = ctypes.cdll.LoadLibrary(str(path))
+    for target, symbol in TARGETS.items():
+        jax.ffi.register_ffi_target(target, jax.ffi.pycapsule(getattr(lib, symbol)), platform="cpu")
+    return lib
+
+
+@contextlib.contextmanager
+def disabled():
+    """Within this block (on this thread) :func:`available` is False: programs traced here are XLA's own.
+    XLA's cost analysis counts no FLOPs in a custom call, so FLOP counts are taken from a program
+    traced like this (``experiments/_bench.py``); also an A/B switch."""
+    _DISABLED.depth = getattr(_DISABLED, "depth", 0) + 1
+    try:
+        yield
+    finally:
+        _DISABLED.depth -= 1
+
+
+def available() -> bool:
+    """Whether the native kernels can run here (builds and registers them on the first call)."""
+    if getattr(_DISABLED, "depth", 0) > 0:
+        return False
+    with _LOCK:
+        if "lib" not in _STATE and "error" not in _STATE:
+            try:
+                _STATE["lib"] = _load()
+            except Exception as e:  # noqa: BLE001 - any failure means XLA's own programs are used
+                _STATE["error"] = f"{type(e).__name__}: {e}"
+                if os.environ.get("EMATCH_JAX_NATIVE", "1") != "0" and _cpu_has_avx512f():
+                    warnings.warn(f"ematch_jax/native: the native CPU kernels are not used ({_STATE['error']})",
+                                  RuntimeWarning, stacklevel=2)
+        return "lib" in _STATE
+
+
+def unavailable_reason() -> str | None:
+    """Why :func:`available` is False (None if it is True or was not asked yet)."""
+    return _STATE.get("error")
