@@ -63,20 +63,21 @@ def loop_free_flops(lower) -> float | None:
     unrolled (other loops, e.g. the TRN's with ``scan_unroll=False``, still count one trip).
 
     ``lower``: a callable returning the ``jax.stages.Lowered`` computation; it is called with the
-    native CPU weight-gradient kernel off (its custom calls count no FLOPs; the convolutions
-    that stand in for them count their own) and with the CPU attention's query chunking off
+    native CPU kernels off (``ematch_jax.native``: their custom calls count no FLOPs; the XLA
+    programs that stand in for them count their own) and with the CPU attention's query chunking off
     (``ematch_jax.model.attention.QUERY_CHUNK_ROWS = None``).
     The chunks run in a ``while`` loop, whose body the cost analysis counts once, not once per
     trip: at 480x640 that hides 267 of 1368 GFLOPs. Chunking changes no arithmetic, so the
     one-pass program's count is the chunked program's true count. Returns None where the
     backend has no cost analysis.
     """
-    from ematch_jax.model import attention, conv_weight_grad_cpu
+    from ematch_jax import native
+    from ematch_jax.model import attention
 
     saved = attention.QUERY_CHUNK_ROWS
     attention.QUERY_CHUNK_ROWS = None
     try:
-        with conv_weight_grad_cpu.disabled():  # the cost analysis counts nothing in a custom call
+        with native.disabled():  # the cost analysis counts nothing in a custom call
             ca = lower().cost_analysis()
     except Exception:  # noqa: BLE001 - not every backend implements cost_analysis
         return None

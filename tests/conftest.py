@@ -88,3 +88,17 @@ def cached_predictors():
     mp.setattr(Predictor, "from_checkpoint", classmethod(from_checkpoint))
     yield cache
     mp.undo()
+
+
+def need_native_kernels():
+    """Skip unless the native CPU kernels (``ematch_jax.native``) run here; under ``CI=true`` on an x86-64
+    machine with AVX-512 (CI's, with g++), fail instead: there they must build."""
+    from ematch_jax import native
+
+    if native.available():
+        return
+    reason = f"native CPU kernels unavailable: {native.unavailable_reason()}"
+    if (os.environ.get("CI", "").lower() == "true" and native._cpu_has_avx512f()
+            and os.environ.get("EMATCH_JAX_NATIVE", "1") != "0"):
+        pytest.fail(reason)
+    pytest.skip(reason)

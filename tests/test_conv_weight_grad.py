@@ -9,19 +9,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from conftest import need_native_kernels
+
 from ematch_jax import native
 from ematch_jax.model import conv_weight_grad_cpu as cw
 from ematch_jax.model import layers
-
-
-def _need_kernel():
-    if cw.available():
-        return
-    reason = f"native weight-gradient kernel unavailable: {cw.unavailable_reason()}"
-    # CI runs on x86-64 machines with AVX-512 and g++: there the kernel must build
-    if os.environ.get("CI") == "true" and native._cpu_has_avx512f() and os.environ.get("EMATCH_JAX_NATIVE", "1") != "0":
-        pytest.fail(reason)
-    pytest.skip(reason)
 
 
 def _xla_weight_grad(x, dy, kernel_hw, strides, padding):
@@ -51,7 +43,7 @@ GEOMETRIES = [
 
 @pytest.mark.parametrize("geometry", GEOMETRIES)
 def test_kernel_equals_xla_weight_gradient(geometry):
-    _need_kernel()
+    need_native_kernels()
     n, h, w, ci, co, k, s, p = geometry
     ho = (h + 2 * p[0][0] - k[0]) // s[0] + 1
     wo = (w + 2 * p[1][0] - k[1]) // s[1] + 1
@@ -71,7 +63,7 @@ def test_kernel_equals_xla_weight_gradient(geometry):
 
 
 def test_kernel_refuses_inconsistent_shapes():
-    _need_kernel()
+    need_native_kernels()
     x = jnp.zeros((1, 8, 8, 4), jnp.float32)
     with pytest.raises(ValueError, match="conv_weight_grad_cpu.py"):
         cw.conv_weight_grad(x, jnp.zeros((1, 7, 8, 2), jnp.float32), (3, 3), (1, 1), ((1, 1), (1, 1)))
@@ -89,7 +81,7 @@ def _custom_calls(fn, *args) -> str:
 def test_layers_route_float32_weight_gradients_to_the_kernel():
     """nnx-style convolutions in float32 get their weight gradient from the kernel (same values as XLA's,
     same forward bits, XLA's input gradient); disabled() or float64 give XLA's own program back."""
-    _need_kernel()
+    need_native_kernels()
     rng = np.random.default_rng(1)
     x = jnp.asarray(rng.normal(size=(2, 9, 12, 24)), jnp.float32)
     w = jnp.asarray(rng.normal(size=(3, 3, 24, 40)) / 15, jnp.float32)
@@ -122,7 +114,7 @@ def test_layers_route_1x1_convolutions_and_dense_layers_to_the_kernel():
     """1x1 convolutions (stride 1 and 2) and ``layers.dot_general`` on NHWC features (what the attention's
     ``nnx.Linear`` layers call) take the kernel's weight gradient: XLA's forward and input gradient bits,
     its weight gradient to float tolerance; other operands (not NHWC, float64) go to lax unchanged."""
-    _need_kernel()
+    need_native_kernels()
     rng = np.random.default_rng(2)
     x = jnp.asarray(rng.normal(size=(2, 7, 10, 24)), jnp.float32)
     w1 = jnp.asarray(rng.normal(size=(1, 1, 24, 40)) / 5, jnp.float32)

@@ -1,12 +1,12 @@
 """On-the-fly correlation lookup == sampling the all-pairs volume (the release's CorrBlock)."""
-import os
-
 import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 from jax.test_util import check_grads
+
+from conftest import need_native_kernels
 
 from ematch_jax import correlation as corr_mod
 from ematch_jax import native
@@ -100,21 +100,12 @@ def test_lookup_gradients():
             np.testing.assert_allclose(g, want, atol=1e-12)
 
 
-def _need_native():
-    if native.available():
-        return
-    reason = f"native kernels unavailable: {native.unavailable_reason()}"
-    if os.environ.get("CI") == "true" and native._cpu_has_avx512f() and os.environ.get("EMATCH_JAX_NATIVE", "1") != "0":
-        pytest.fail(reason)  # CI's x86-64 machines have AVX-512 and g++: there the kernels must build
-    pytest.skip(reason)
-
-
 @pytest.mark.parametrize("shape,radius", [((2, 4, 5, 3), 2), ((1, 6, 7, 20), 4), ((1, 5, 9, 128), 4),
                                           ((1, 3, 4, 256), 1)])
 def test_native_lookup_equals_volume_lookup_float32(shape, radius):
     """The CPU kernel: the float64 volume lookup to float32 rounding, the taps loop's values, the same bits
     on every call, and what 'auto' picks in float32 (not in float64)."""
-    _need_native()
+    need_native_kernels()
     b, h, w, c = shape
     f0, f1, coords = inputs(b=b, h=h, w=w, c=c, seed=4)
     a0, a1, co = (jnp.asarray(t, jnp.float32) for t in (f0, f1, coords))
@@ -138,7 +129,7 @@ def test_native_lookup_equals_volume_lookup_float32(shape, radius):
 def test_native_lookup_gradients_equal_taps():
     """The kernel's backward pass (df0 by windows, df1 by scatter into per-part copies) against XLA's
     gradients of the taps loop, for f0, f1 and the coordinates; deterministic."""
-    _need_native()
+    need_native_kernels()
     f0, f1, coords = inputs(b=2, h=5, w=6, c=20, seed=5, spread=2.0)
     args = tuple(jnp.asarray(t, jnp.float32) for t in (f0, f1, coords))
     grads = lambda m: jax.jit(jax.grad(  # noqa: E731
@@ -154,7 +145,7 @@ def test_native_lookup_gradients_equal_taps():
 def test_native_kernel_errors():
     """A window outside the padded map is an error from the kernel (never a read out of bounds);
     method='native' where it cannot run says why."""
-    _need_native()
+    need_native_kernels()
     q = jnp.ones((3, 8), jnp.float32)
     flat = jnp.ones((40, 8), jnp.float32)
     bad = jnp.asarray([0, 1, 30], jnp.int32)  # 30 + (n - 1) * wp + n - 1 >= 40

@@ -13,6 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
+from ematch_jax import native
 from ematch_jax.model.layers import call_pure, dot_general, xavier_init
 
 
@@ -21,6 +22,50 @@ from ematch_jax.model.layers import call_pure, dot_general, xavier_init
 #: L2/L3 instead of the whole ``(B, L, L)`` matrix going through memory: at 1/8 of 480x640
 #: (L = 4800, C = 128) a layer takes 175 ms instead of 265-285 ms, bit for bit the same numbers.
 QUERY_CHUNK_ROWS = 320
+
+
+NATIVE_TARGET = "ematch_jax_attention_f32"
+NATIVE_THREADS = 16  # at most this many threads (the caller's and XLA's pool threads) per call
+
+
+def native_applies(q: jax.Array) -> bool:
+    """Whether attention on ``q`` evaluates with the native kernel (``ematch_jax/native/attention.cc``):
+    on CPU, float32, where :func:`ematch_jax.native.available`. Only the plain (undifferentiated)
+    evaluation does (inference): under ``jax.grad`` the forward and backward passes stay XLA's.
+
+    Why: XLA:CPU runs the score, softmax and weighting as separate kernels through memory; the fused
+    kernel keeps a block of scores in L2. At 1/8 of 480x640, (2, 4800, 4800, 128): 180-190 -> 142-147 ms
+    a layer; 8x8 shifted windows at 1/4, (128, 300, 300, 128): 90 -> 46 ms (2 cores, a slow hour).
+    """
+    return q.dtype == jnp.float32 and jax.default_backend() == "cpu" and native.available()
+
+
+def _native_attention(q, k, v, mask=None):
+    """The kernel: ``q (G, L, C)``, ``k, v (G, M, C)``, ``mask (W, L, M)`` added to group ``g``'s scores
+    as ``mask[g % W]`` (or None) -> ``(G, L, C)``, scale ``1/sqrt(C)``."""
+    if not native.available():
+        raise RuntimeError(f"ematch_jax/model/attention.py: native kernels not available ({native.unavailable_reason()})")
+    call = jax.ffi.ffi_call(NATIVE_TARGET, jax.ShapeDtypeStruct(q.shape, q.dtype), vmap_method="sequential")
+    m = jnp.zeros((1, 1, 1), jnp.float32) if mask is None else jnp.asarray(mask, jnp.float32)
+    return call(q, k, v, m, scale=np.float32(1 / math.sqrt(q.shape[-1])), masked=mask is not None,
+                threads=np.int64(NATIVE_THREADS))
+
+
+def _native_primal(xla_fn, native_fn):
+    """``xla_fn`` whose plain evaluation is ``native_fn`` (the same values up to float32 rounding) and
+    whose derivatives are ``xla_fn``'s own."""
+    @jax.custom_vjp
+    def f(*args):
+        return native_fn(*args)
+
+    def fwd(*args):
+        return jax.vjp(xla_fn, *args)
+
+    def bwd(vjp, g):
+        return vjp(g)
+
+    f.defvjp(fwd, bwd)
+    return f
 
 
 def _attention_rows(q, k, v):
@@ -35,9 +80,13 @@ def full_attention(q: jax.Array, k: jax.Array, v: jax.Array, *, chunk_rows: int 
 
     ``chunk_rows``: compute the queries in chunks of about this many rows with ``lax.map`` (each
     row's arithmetic is unchanged, so the values are identical; the backward pass runs chunk by
-    chunk too). ``-1`` (default): :data:`QUERY_CHUNK_ROWS` on CPU, one pass elsewhere (GPUs and
-    TPUs run the whole matrix in one kernel); ``None`` or 0: one pass.
+    chunk too). ``-1`` (default): where :func:`native_applies`, the native kernel (derivatives from
+    the chunks), else :data:`QUERY_CHUNK_ROWS` on CPU, one pass elsewhere (GPUs and TPUs run the
+    whole matrix in one kernel); ``None`` or 0: one pass.
     """
+    if chunk_rows == -1 and native_applies(q):
+        return _native_primal(lambda q_, k_, v_: full_attention(q_, k_, v_, chunk_rows=QUERY_CHUNK_ROWS),
+                              _native_attention)(q, k, v)
     if chunk_rows == -1:
         chunk_rows = QUERY_CHUNK_ROWS if jax.default_backend() == "cpu" else None
     b, n_q, c = q.shape
@@ -86,11 +135,23 @@ def shift_window_mask(h: int, w: int, splits: int) -> np.ndarray:
 
 
 def window_attention(q: jax.Array, k: jax.Array, v: jax.Array, *, splits: int,
-                     shift: bool) -> jax.Array:
+                     shift: bool, use_native: bool | None = None) -> jax.Array:
     """Attention inside ``splits x splits`` windows; ``q, k, v (B, H, W, C)`` -> ``(B, H, W, C)``.
 
     With ``shift``: roll by ``-(window // 2)`` on both axes, add the -100 mask, roll back.
+    ``use_native`` (default: :func:`native_applies`): evaluate with the native kernel (derivatives
+    XLA's).
     """
+    if use_native is None:
+        use_native = native_applies(q)
+    if use_native:
+        def run(q_, k_, v_):
+            return _window_attention_native(q_, k_, v_, splits=splits, shift=shift)
+
+        def xla(q_, k_, v_):
+            return window_attention(q_, k_, v_, splits=splits, shift=shift, use_native=False)
+
+        return _native_primal(xla, run)(q, k, v)
     b, h, w, c = q.shape
     sh, sw = (h // splits) // 2, (w // splits) // 2
     if shift:
@@ -110,6 +171,18 @@ def window_attention(q: jax.Array, k: jax.Array, v: jax.Array, *, splits: int,
     if shift:
         out = jnp.roll(out, (sh, sw), axis=(1, 2))
     return out
+
+
+def _window_attention_native(q, k, v, *, splits: int, shift: bool):
+    b, h, w, c = q.shape
+    sh, sw = (h // splits) // 2, (w // splits) // 2
+    if shift:
+        q, k, v = (jnp.roll(t, (-sh, -sw), axis=(1, 2)) for t in (q, k, v))
+    qw, kw, vw = (split_windows(t, splits).reshape(b * splits * splits, -1, c) for t in (q, k, v))
+    mask = shift_window_mask(h, w, splits) if shift else None
+    out = _native_attention(qw, kw, vw, mask).reshape(b, splits * splits, -1, c)
+    out = merge_windows(out, splits, h, w)
+    return jnp.roll(out, (sh, sw), axis=(1, 2)) if shift else out
 
 
 def attend(q, k, v, *, splits: int, shift: bool):

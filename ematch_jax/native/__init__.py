@@ -37,12 +37,14 @@ from pathlib import Path
 
 __all__ = ["available", "disabled", "library_path", "unavailable_reason", "SOURCES", "TARGETS"]
 
-SOURCES = tuple(Path(__file__).with_name(name) for name in ("conv_weight_grad.cc", "local_correlation.cc"))
+SOURCES = tuple(Path(__file__).with_name(name) for name in ("conv_weight_grad.cc", "local_correlation.cc", "attention.cc"))
+HEADERS = tuple(Path(__file__).with_name(name) for name in ("parallel.h",))
 #: FFI target name -> the library's handler symbol
 TARGETS = {
     "ematch_jax_conv_weight_grad_f32": "EmatchConvWeightGradF32",
     "ematch_jax_local_correlation_f32": "EmatchLocalCorrelationF32",
     "ematch_jax_local_correlation_bwd_f32": "EmatchLocalCorrelationBwdF32",
+    "ematch_jax_attention_f32": "EmatchAttentionF32",
 }
 FLAGS = ("-O3", "-std=c++17", "-mavx512f", "-mfma", "-shared", "-fPIC")
 
@@ -83,7 +85,7 @@ def library_path() -> Path:
     import jaxlib
 
     digest = hashlib.sha256()
-    for source in SOURCES:
+    for source in SOURCES + HEADERS:
         digest.update(source.name.encode())
         digest.update(source.read_bytes())
     digest.update(" ".join(FLAGS).encode())
@@ -117,7 +119,7 @@ def _load():
         raise RuntimeError("disabled by EMATCH_JAX_NATIVE=0")
     if not _cpu_has_avx512f():
         raise RuntimeError("this CPU has no AVX-512F")
-    for source in SOURCES:
+    for source in SOURCES + HEADERS:
         if not source.is_file():
             raise RuntimeError(f"{source} is missing")
     import jax

@@ -22,14 +22,14 @@
 #include <immintrin.h>
 
 #include <algorithm>
-#include <atomic>
 #include <cstdint>
 #include <memory>
-#include <thread>
 
+#include "parallel.h"
 #include "xla/ffi/api/ffi.h"
 
 namespace ffi = xla::ffi;
+using ematch_native::ParallelFor;
 
 namespace {
 
@@ -40,29 +40,6 @@ constexpr int kMaxVectors = 16;  // C <= 256
 struct Shape {
   int64_t p, c, r, n, wp;
 };
-
-// Run fn(k) for k in [0, count) on the caller and up to (threads - 1) pool tasks; returns when all ran.
-template <typename Fn>
-void ParallelFor(ffi::ThreadPool& pool, int64_t count, int64_t threads, Fn fn) {
-  struct Work {
-    Fn fn;
-    int64_t count;
-    std::atomic<int64_t> next{0}, done{0};
-    explicit Work(Fn f, int64_t c) : fn(std::move(f)), count(c) {}
-    void Run() {
-      for (int64_t k; (k = next.fetch_add(1, std::memory_order_relaxed)) < count;) {
-        fn(k);
-        done.fetch_add(1, std::memory_order_release);
-      }
-    }
-  };
-  auto work = std::make_shared<Work>(fn, count);
-  const int64_t helpers = std::min({std::max<int64_t>(pool.num_threads(), 1) - 1, threads - 1, count - 1});
-  for (int64_t t = 0; t < helpers; ++t) pool.Schedule([work] { work->Run(); });
-  work->Run();
-  // only work that a running thread has claimed is waited for: a task that starts late finds none
-  while (work->done.load(std::memory_order_acquire) < count) std::this_thread::yield();
-}
 
 template <int NV>
 inline void LoadRow(const float* src, __mmask16 last, __m512* v) {

@@ -1,0 +1,82 @@
+"""The native CPU attention kernel (ematch_jax/native/attention.cc) against XLA's softmax attention."""
+import math
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from conftest import need_native_kernels
+
+from ematch_jax import native
+from ematch_jax.model import attention as A
+
+
+def _reference(q, k, v, mask=None):
+    s = jnp.einsum("glc,gmc->glm", q, k) / math.sqrt(q.shape[-1])
+    if mask is not None:
+        s = (s.reshape(-1, mask.shape[0], *s.shape[1:]) + mask).reshape(s.shape)
+    return jnp.einsum("glm,gmc->glc", jax.nn.softmax(s, axis=-1), v)
+
+
+@pytest.mark.parametrize("g,l,m,c,w", [
+    (1, 1, 1, 1, 0),          # one query, one key
+    (3, 7, 11, 5, 0),         # remainders of every tile (6 queries, 64 keys, 16 channels)
+    (4, 50, 70, 20, 2),       # masked, 2 windows per image
+    (2, 53, 300, 128, 1),     # the model's width, more keys than a 256-key block
+    (2, 97, 129, 33, 0),      # query blocks of 48 and a partial one
+])
+def test_kernel_equals_softmax_attention(g, l, m, c, w):
+    need_native_kernels()
+    rng = np.random.default_rng(0)
+    q, k, v = (jnp.asarray(rng.normal(size=s) * 2, jnp.float32) for s in ((g, l, c), (g, m, c), (g, m, c)))
+    mask = jnp.asarray(np.where(rng.random((w, l, m)) < 0.3, -100.0, 0.0), jnp.float32) if w else None
+    out = jax.jit(lambda q, k, v: A._native_attention(q, k, v, mask))(q, k, v)
+    chex.assert_shape(out, (g, l, c))
+    chex.assert_type(out, jnp.float32)
+    with jax.enable_x64(True):
+        ref = _reference(*(jnp.asarray(t, jnp.float64) for t in (q, k, v)),
+                         None if mask is None else jnp.asarray(mask, jnp.float64))
+    np.testing.assert_allclose(out, ref, atol=2e-5, rtol=1e-5)
+    again = jax.jit(lambda q, k, v: A._native_attention(q, k, v, mask))(q, k, v)
+    np.testing.assert_array_equal(out, again)  # fixed order of operations
+
+
+def _text(fn, *args):
+    return jax.jit(fn).lower(*args).as_text()
+
+
+@pytest.mark.parametrize("shift", [False, True])
+def test_model_attention_uses_kernel_for_inference_only(shift):
+    """window_attention / full_attention evaluate with the kernel (XLA's values to float32 rounding);
+    their gradients are XLA's own, bit for bit, with no kernel in the program; native.disabled() or
+    float64 give XLA's programs back."""
+    need_native_kernels()
+    rng = np.random.default_rng(1)
+    q, k, v = (jnp.asarray(rng.normal(size=(2, 16, 24, 32)), jnp.float32) for _ in range(3))
+    win = lambda *a: A.window_attention(*a, splits=2, shift=shift)  # noqa: E731
+    xla_win = lambda *a: A.window_attention(*a, splits=2, shift=shift, use_native=False)  # noqa: E731
+    flat = tuple(t.reshape(2, -1, 32) for t in (q, k, v))
+    full = lambda *a: A.full_attention(*a)  # noqa: E731
+    xla_full = lambda *a: A.full_attention(*a, chunk_rows=None)  # noqa: E731
+    for ours, xla, args in ((win, xla_win, (q, k, v)), (full, xla_full, flat)):
+        np.testing.assert_allclose(jax.jit(ours)(*args), jax.jit(xla)(*args), atol=2e-6, rtol=1e-5)
+        assert A.NATIVE_TARGET in _text(ours, *args)
+        loss = lambda f: lambda *a: jnp.sum(jnp.sin(f(*a)))  # noqa: E731
+        grad = jax.grad(loss(ours), argnums=(0, 1, 2))
+        assert A.NATIVE_TARGET not in _text(grad, *args)
+        for a, b in zip(jax.jit(grad)(*args), jax.jit(jax.grad(loss(xla), argnums=(0, 1, 2)))(*args)):
+            np.testing.assert_allclose(a, b, atol=1e-6, rtol=1e-6)
+        with native.disabled():
+            assert A.NATIVE_TARGET not in _text(lambda *a: ours(*a), *args)
+        with jax.enable_x64(True):
+            assert A.NATIVE_TARGET not in _text(lambda *a: ours(*a), *(jnp.asarray(t, jnp.float64) for t in args))
+
+
+def test_kernel_refuses_inconsistent_shapes():
+    need_native_kernels()
+    q = jnp.ones((4, 5, 8), jnp.float32)
+    with pytest.raises(Exception, match="do not agree"):
+        jax.block_until_ready(A._native_attention(q, jnp.ones((4, 6, 8), jnp.float32), jnp.ones((4, 7, 8), jnp.float32)))
+    with pytest.raises(Exception, match="do not agree"):  # 4 groups are not a whole number of 3 windows
+        jax.block_until_ready(A._native_attention(q, q, q, jnp.zeros((3, 5, 5), jnp.float32)))
