@@ -7,8 +7,9 @@
 // from ematch_jax/model/attention.py, which says why.
 //
 // Work: tasks of (group, block of kRows queries), claimed by the calling thread and up to (threads - 1)
-// tasks on XLA's thread pool. First every group's k is transposed into panels of 64 keys, (C, 64) each,
-// so that a score tile streams one contiguous panel. A task computes its (kRows, M) score block (in L2) in tiles of 6 queries x 64 keys
+// tasks on XLA's thread pool; a small group (a window: at most kGroupScores scores) is one task. Keys are
+// first transposed into panels of 64 keys, (C, 64) each, so that a score tile streams one contiguous
+// panel (a small group's into its task's own buffer, which stays in L2). A task computes its (kRows, M) score block (in L2) in tiles of 6 queries x 64 keys
 // (24 AVX-512 accumulators, key blocks of kKeys reused across the query tiles), takes each row's max,
 // exponent and sum, then accumulates P v in tiles of 6 queries x 64 channels over the same key blocks
 // and divides by the sums. Every output is one fixed sequence of float32 operations: the same bits on
@@ -32,13 +33,13 @@ constexpr int kTileRows = 6;   // queries per micro-tile
 constexpr int kTileVecs = 4;   // 16-float vectors per micro-tile row: 64 keys or channels
 constexpr int64_t kRows = 48;  // queries per task
 constexpr int64_t kKeys = 256; // keys per block
+constexpr int64_t kGroupScores = 128 * 1024;  // groups with at most this many scores run as one task
 
 struct Problem {
   int64_t g, l, m, c, w;
   float scale;
   bool masked;
   const float* q;
-  const float* kt;  // (G, ceil(M / 64), C, 64): k transposed in panels of 64 keys, zero-padded
   const float* v;
   const float* mask;
   float* out;
@@ -149,11 +150,23 @@ void ValueTileAny(const Problem& p, const float* pr, int64_t ld, const float* vg
   }
 }
 
-// One task: queries [i0, i1) of group g; s is a (kRows, M) scratch block.
-void Block(const Problem& p, int64_t g, int64_t i0, int64_t i1, float* s) {
+// k[g] (M, C) -> panels of 64 keys, (ceil(M / 64), C, 64), zero-padded.
+void PackKeys(const Problem& p, const float* k, int64_t g, float* dst) {
+  constexpr int64_t pw = 16 * kTileVecs;
+  const float* src = k + g * p.m * p.c;
+  for (int64_t j0 = 0; j0 < p.m; j0 += pw, dst += p.c * pw, src += pw * p.c) {
+    const int64_t n = std::min(pw, p.m - j0);
+    if (n < pw) std::fill(dst, dst + p.c * pw, 0.0f);
+    for (int64_t c0 = 0; c0 < p.c; c0 += 16)
+      for (int64_t j = 0; j < n; ++j)
+        for (int64_t c = c0; c < std::min(p.c, c0 + 16); ++c) dst[c * pw + j] = src[j * p.c + c];
+  }
+}
+
+// Queries [i0, i1) of group g (at most kRows), with its packed keys ktg; s is a (kRows, M) scratch block.
+void Block(const Problem& p, const float* ktg, int64_t g, int64_t i0, int64_t i1, float* s) {
   const int64_t rows = i1 - i0, ld = p.m;
   const float* qg = p.q + g * p.l * p.c;
-  const float* ktg = p.kt + g * Panels(p.m) * p.c * (16 * kTileVecs);
   const float* vg = p.v + g * p.m * p.c;
   constexpr int64_t tile_w = 16 * kTileVecs;
   for (int64_t jb = 0; jb < p.m; jb += kKeys) {
@@ -213,33 +226,32 @@ ffi::Error Attention(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> q, ffi::Buffer<
              dout = out->dimensions();
   if (dq.size() != 3 || dk.size() != 3 || dv.size() != 3 || dm.size() != 3 || dout.size() != 3)
     return ffi::Error::InvalidArgument("attention: q, k, v, mask and out must be rank 3");
-  Problem p{dq[0], dq[1], dk[1], dq[2], dm[0], scale, masked, q.typed_data(), nullptr, v.typed_data(),
+  Problem p{dq[0], dq[1], dk[1], dq[2], dm[0], scale, masked, q.typed_data(), v.typed_data(),
             mask.typed_data(), out->typed_data()};
   if (dk[0] != p.g || dv[0] != p.g || dk[2] != p.c || dv[1] != p.m || dv[2] != p.c || dout[0] != p.g ||
       dout[1] != p.l || dout[2] != p.c || p.m < 1 ||
       (masked && (p.w < 1 || p.g % p.w != 0 || dm[1] != p.l || dm[2] != p.m)))
     return ffi::Error::InvalidArgument("attention: shapes q (G, L, C), k, v (G, M, C), mask (W, L, M) do not agree");
   if (p.g == 0 || p.l == 0 || p.c == 0) return ffi::Error::Success();
-  constexpr int64_t pw = 16 * kTileVecs;
-  const int64_t panels = Panels(p.m);
-  std::unique_ptr<float[]> kt(new float[p.g * panels * p.c * pw]);
   const float* kp = k.typed_data();
-  float* ktp = kt.get();
-  ParallelFor(pool, p.g * panels, threads, [&](int64_t t) {  // keys [j0, j0 + 64) of group g -> (C, 64)
-    const int64_t g = t / panels, j0 = (t % panels) * pw, n = std::min(pw, p.m - j0);
-    const float* src = kp + (g * p.m + j0) * p.c;
-    float* dst = ktp + t * p.c * pw;
-    if (n < pw) std::fill(dst, dst + p.c * pw, 0.0f);
-    for (int64_t c0 = 0; c0 < p.c; c0 += 16)
-      for (int64_t j = 0; j < n; ++j)
-        for (int64_t c = c0; c < std::min(p.c, c0 + 16); ++c) dst[c * pw + j] = src[j * p.c + c];
-  });
-  p.kt = ktp;
+  const int64_t packed = Panels(p.m) * p.c * 16 * kTileVecs;  // floats of one group's packed keys
+  if (p.l * p.m <= kGroupScores) {
+    // Small groups (windows): one task per group, its packed keys and scores in the task's own buffers.
+    ParallelFor(pool, p.g, threads, [&](int64_t g) {
+      std::unique_ptr<float[]> kt(new float[packed]), s(new float[kRows * p.m]);
+      PackKeys(p, kp, g, kt.get());
+      for (int64_t i0 = 0; i0 < p.l; i0 += kRows) Block(p, kt.get(), g, i0, std::min(p.l, i0 + kRows), s.get());
+    });
+    return ffi::Error::Success();
+  }
+  // Large groups (global attention): every group's keys packed once, then tasks of kRows queries.
+  std::unique_ptr<float[]> kt(new float[p.g * packed]);
+  ParallelFor(pool, p.g, threads, [&](int64_t g) { PackKeys(p, kp, g, kt.get() + g * packed); });
   const int64_t blocks = (p.l + kRows - 1) / kRows;
   ParallelFor(pool, p.g * blocks, threads, [&](int64_t t) {
     const int64_t g = t / blocks, i0 = (t % blocks) * kRows;
     std::unique_ptr<float[]> s(new float[kRows * p.m]);
-    Block(p, g, i0, std::min(p.l, i0 + kRows), s.get());
+    Block(p, kt.get() + g * packed, g, i0, std::min(p.l, i0 + kRows), s.get());
   });
   return ffi::Error::Success();
 }
