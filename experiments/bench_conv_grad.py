@@ -1,6 +1,6 @@
 """Weight gradients of the paper model's convolutions at its training shapes (288x384, batch 1): XLA's
 own, the per-tap GEMMs (``layers.conv_weight_grad_taps``, stride 1 only) and the native CPU kernel
-(``ematch_jax/model/conv_weight_grad.cc``); prints JSON with milliseconds (median) and GFLOP/s.
+(``ematch_jax/native/conv_weight_grad.cc``); prints JSON with milliseconds (median) and GFLOP/s.
 
     python experiments/bench_conv_grad.py              # the shapes below, 7 repeats
     python experiments/bench_conv_grad.py --quick      # two small shapes, 2 repeats (smoke test)

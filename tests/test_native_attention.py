@@ -31,15 +31,20 @@ def test_kernel_equals_softmax_attention(g, l, m, c, w):
     rng = np.random.default_rng(0)
     q, k, v = (jnp.asarray(rng.normal(size=s) * 2, jnp.float32) for s in ((g, l, c), (g, m, c), (g, m, c)))
     mask = jnp.asarray(np.where(rng.random((w, l, m)) < 0.3, -100.0, 0.0), jnp.float32) if w else None
-    out = jax.jit(lambda q, k, v: A._native_attention(q, k, v, mask))(q, k, v)
+    # rows in a shuffled order: group g's query i is row qr[g, i] of q and of the output
+    qr = rng.permutation(g * l).astype(np.int32).reshape(g, l)
+    kr = rng.permutation(g * m).astype(np.int32).reshape(g, m)
+    run = jax.jit(lambda q, k, v: A._native_attention(  # noqa: E731
+        q.reshape(-1, c)[np.argsort(qr.ravel())], k.reshape(-1, c)[np.argsort(kr.ravel())],
+        v.reshape(-1, c)[np.argsort(kr.ravel())], qr, kr, mask)[qr.ravel()].reshape(g, l, c))
+    out = run(q, k, v)
     chex.assert_shape(out, (g, l, c))
     chex.assert_type(out, jnp.float32)
     with jax.enable_x64(True):
         ref = _reference(*(jnp.asarray(t, jnp.float64) for t in (q, k, v)),
                          None if mask is None else jnp.asarray(mask, jnp.float64))
     np.testing.assert_allclose(out, ref, atol=2e-5, rtol=1e-5)
-    again = jax.jit(lambda q, k, v: A._native_attention(q, k, v, mask))(q, k, v)
-    np.testing.assert_array_equal(out, again)  # fixed order of operations
+    np.testing.assert_array_equal(out, run(q, k, v))  # fixed order of operations
 
 
 def _text(fn, *args):
@@ -73,10 +78,28 @@ def test_model_attention_uses_kernel_for_inference_only(shift):
             assert A.NATIVE_TARGET not in _text(lambda *a: ours(*a), *(jnp.asarray(t, jnp.float64) for t in args))
 
 
-def test_kernel_refuses_inconsistent_shapes():
+def test_window_rows_are_the_rolled_windows():
+    """window_rows lists the pixels of split_windows(roll(x)) in its order, each pixel once."""
+    b, h, w, k = 2, 6, 8, 2
+    x = np.arange(b * h * w).reshape(b, h, w, 1)
+    for shift in (False, True):
+        sh, sw = ((h // k) // 2, (w // k) // 2) if shift else (0, 0)
+        want = np.asarray(A.split_windows(jnp.roll(jnp.asarray(x), (-sh, -sw), axis=(1, 2)), k))[..., 0]
+        rows = A.window_rows(b, h, w, k, shift)
+        np.testing.assert_array_equal(rows, want.reshape(b * k * k, -1))
+        assert sorted(rows.ravel()) == list(range(b * h * w))
+
+
+def test_kernel_refuses_inconsistent_shapes_and_rows():
     need_native_kernels()
-    q = jnp.ones((4, 5, 8), jnp.float32)
+    q = jnp.ones((20, 8), jnp.float32)
+    rows = np.arange(20, dtype=np.int32).reshape(4, 5)
+    run = lambda *a: jax.block_until_ready(A._native_attention(*a))  # noqa: E731
     with pytest.raises(Exception, match="do not agree"):
-        jax.block_until_ready(A._native_attention(q, jnp.ones((4, 6, 8), jnp.float32), jnp.ones((4, 7, 8), jnp.float32)))
+        run(q, jnp.ones((24, 8), jnp.float32), jnp.ones((28, 8), jnp.float32), rows, rows)
     with pytest.raises(Exception, match="do not agree"):  # 4 groups are not a whole number of 3 windows
-        jax.block_until_ready(A._native_attention(q, q, q, jnp.zeros((3, 5, 5), jnp.float32)))
+        run(q, q, q, rows, rows, jnp.zeros((3, 5, 5), jnp.float32))
+    with pytest.raises(Exception, match="outside"):
+        run(q, q, q, rows, rows + 1)
+    with pytest.raises(Exception, match="exactly once"):
+        run(q, q, q, np.zeros((4, 5), np.int32), rows)

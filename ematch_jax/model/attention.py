@@ -40,15 +40,26 @@ def native_applies(q: jax.Array) -> bool:
     return q.dtype == jnp.float32 and jax.default_backend() == "cpu" and native.available()
 
 
-def _native_attention(q, k, v, mask=None):
-    """The kernel: ``q (G, L, C)``, ``k, v (G, M, C)``, ``mask (W, L, M)`` added to group ``g``'s scores
-    as ``mask[g % W]`` (or None) -> ``(G, L, C)``, scale ``1/sqrt(C)``."""
+def _native_attention(q, k, v, q_rows, k_rows, mask=None):
+    """The kernel on feature rows: ``q (Nq, C)``, ``k, v (Nk, C)``; ``q_rows (G, L)``, ``k_rows (G, M)``
+    int32, the rows of group ``g``'s queries and keys (``q_rows`` lists every row of ``q`` once);
+    ``mask (W, L, M)`` added to group ``g``'s scores as ``mask[g % W]`` (or None). Returns ``(Nq, C)``:
+    row ``q_rows[g, i]`` is that query's attention over its group's keys, scale ``1/sqrt(C)``."""
     if not native.available():
         raise RuntimeError(f"ematch_jax/model/attention.py: native kernels not available ({native.unavailable_reason()})")
     call = jax.ffi.ffi_call(NATIVE_TARGET, jax.ShapeDtypeStruct(q.shape, q.dtype), vmap_method="sequential")
     m = jnp.zeros((1, 1, 1), jnp.float32) if mask is None else jnp.asarray(mask, jnp.float32)
-    return call(q, k, v, m, scale=np.float32(1 / math.sqrt(q.shape[-1])), masked=mask is not None,
+    return call(q, k, v, jnp.asarray(q_rows, jnp.int32), jnp.asarray(k_rows, jnp.int32), m,
+                scale=np.float32(1 / math.sqrt(q.shape[-1])), masked=mask is not None,
                 threads=np.int64(NATIVE_THREADS))
+
+
+def _native_full_attention(q, k, v):
+    b, n_q, c = q.shape
+    n_k = k.shape[1]
+    rows = lambda n: np.arange(b * n, dtype=np.int32).reshape(b, n)  # noqa: E731
+    out = _native_attention(q.reshape(-1, c), k.reshape(-1, c), v.reshape(-1, c), rows(n_q), rows(n_k))
+    return out.reshape(b, n_q, c)
 
 
 def _native_primal(xla_fn, native_fn):
@@ -86,7 +97,7 @@ def full_attention(q: jax.Array, k: jax.Array, v: jax.Array, *, chunk_rows: int 
     """
     if chunk_rows == -1 and native_applies(q):
         return _native_primal(lambda q_, k_, v_: full_attention(q_, k_, v_, chunk_rows=QUERY_CHUNK_ROWS),
-                              _native_attention)(q, k, v)
+                              _native_full_attention)(q, k, v)
     if chunk_rows == -1:
         chunk_rows = QUERY_CHUNK_ROWS if jax.default_backend() == "cpu" else None
     b, n_q, c = q.shape
@@ -173,16 +184,26 @@ def window_attention(q: jax.Array, k: jax.Array, v: jax.Array, *, splits: int,
     return out
 
 
+def window_rows(b: int, h: int, w: int, splits: int, shift: bool) -> np.ndarray:
+    """The NHWC rows (``n * h * w + y * w + x``) of every window's pixels, ``(b * K * K, h/K * w/K)``
+    int32: windows image-major, then row-major in the grid, pixels row-major in the window, as
+    :func:`split_windows` orders them; with ``shift`` those of the image rolled by ``-(window // 2)``."""
+    k = splits
+    wh, ww = h // k, w // k
+    sh, sw = (wh // 2, ww // 2) if shift else (0, 0)
+    y = (np.arange(k)[:, None, None, None] * wh + np.arange(wh)[None, None, :, None] + sh) % h  # (K, 1, wh, 1)
+    x = (np.arange(k)[None, :, None, None] * ww + np.arange(ww)[None, None, None, :] + sw) % w  # (1, K, 1, ww)
+    pix = (y * w + x).reshape(k * k, wh * ww)
+    return (np.arange(b)[:, None, None] * (h * w) + pix[None]).reshape(b * k * k, wh * ww).astype(np.int32)
+
+
 def _window_attention_native(q, k, v, *, splits: int, shift: bool):
+    # The kernel reads and writes the windows' pixels in place (no roll, split, merge): window_rows.
     b, h, w, c = q.shape
-    sh, sw = (h // splits) // 2, (w // splits) // 2
-    if shift:
-        q, k, v = (jnp.roll(t, (-sh, -sw), axis=(1, 2)) for t in (q, k, v))
-    qw, kw, vw = (split_windows(t, splits).reshape(b * splits * splits, -1, c) for t in (q, k, v))
+    rows = window_rows(b, h, w, splits, shift)
     mask = shift_window_mask(h, w, splits) if shift else None
-    out = _native_attention(qw, kw, vw, mask).reshape(b, splits * splits, -1, c)
-    out = merge_windows(out, splits, h, w)
-    return jnp.roll(out, (sh, sw), axis=(1, 2)) if shift else out
+    out = _native_attention(q.reshape(-1, c), k.reshape(-1, c), v.reshape(-1, c), rows, rows, mask)
+    return out.reshape(b, h, w, c)
 
 
 def attend(q, k, v, *, splits: int, shift: bool):

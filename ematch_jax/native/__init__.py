@@ -20,6 +20,10 @@ concurrent first uses never load a half-written file. About 10 s, once.
 where no compiler or header is found, where the build fails (a warning says why, once), or where the
 environment sets ``EMATCH_JAX_NATIVE=0``. Every kernel sums in a fixed order whatever the thread
 count (the same inputs give the same bits); its other threads are tasks on XLA's own CPU thread pool.
+
+The functions that call them define their derivatives with ``jax.custom_vjp``: reverse mode
+(``jax.grad``, ``jax.vjp``) works as with XLA's programs; for forward mode (``jax.jvp``,
+``jax.jacfwd``) trace inside :func:`disabled` (or set ``EMATCH_JAX_NATIVE=0``).
 """
 from __future__ import annotations
 

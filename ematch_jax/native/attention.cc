@@ -1,9 +1,11 @@
 // Single-head softmax attention over independent groups on x86-64 CPUs with AVX-512, for XLA's typed FFI:
 //
-//   out[g, i, :] = sum_j softmax_j(scale * q[g, i, :] . k[g, j, :] + mask[g % W, i, j]) v[g, j, :]
+//   out[qi[g, i], :] = sum_j softmax_j(scale * q[qi[g, i], :] . k[ki[g, j], :] + mask[g % W, i, j]) v[ki[g, j], :]
 //
-// q (G, L, C), k and v (G, M, C), mask (W, L, M) when `masked` (Swin's shifted windows; W windows per
-// image, groups image-major), out (G, L, C). Built and loaded by ematch_jax/native/__init__.py; called
+// q and out (Nq, C), k and v (Nk, C): feature rows; qi (G, L) and ki (G, M): the rows of group g's queries
+// and keys (for windows, the pixels of each window of the NHWC maps, rolled or not: no copies in window
+// order); every row of out must be some (g, i) exactly once. mask (W, L, M) when `masked` (Swin's shifted
+// windows; W windows per image, groups image-major). Built and loaded by ematch_jax/native/__init__.py; called
 // from ematch_jax/model/attention.py, which says why.
 //
 // Work: tasks of (group, block of kRows queries), claimed by the calling thread and up to (threads - 1)
@@ -20,6 +22,7 @@
 #include <cmath>
 #include <cstdint>
 #include <memory>
+#include <vector>
 
 #include "parallel.h"
 #include "xla/ffi/api/ffi.h"
@@ -41,6 +44,8 @@ struct Problem {
   bool masked;
   const float* q;
   const float* v;
+  const int32_t* qi;
+  const int32_t* ki;
   const float* mask;
   float* out;
 };
@@ -69,8 +74,10 @@ inline __m512 ExpNonPositive(__m512 x) {
 
 // s[r, j0 + :16 NV] = scale * q[i0 + r, :] . kt[:, j0 + :16 NV] for R queries (last vector `last`-masked).
 template <int R, int NV>
-void ScoreTile(const Problem& p, const float* qg, const float* ktg, float* s, int64_t ld, int64_t i0, int64_t j0,
+void ScoreTile(const Problem& p, const int32_t* qrows, const float* ktg, float* s, int64_t ld, int64_t i0, int64_t j0,
                __mmask16 last) {
+  const float* qr[R];
+  for (int r = 0; r < R; ++r) qr[r] = p.q + static_cast<int64_t>(qrows[i0 + r]) * p.c;
   __m512 acc[R][NV];
   for (int r = 0; r < R; ++r)
     for (int v = 0; v < NV; ++v) acc[r][v] = _mm512_setzero_ps();
@@ -80,7 +87,7 @@ void ScoreTile(const Problem& p, const float* qg, const float* ktg, float* s, in
     for (int v = 0; v < NV - 1; ++v) kv[v] = _mm512_loadu_ps(kr + 16 * v);
     kv[NV - 1] = _mm512_maskz_loadu_ps(last, kr + 16 * (NV - 1));
     for (int r = 0; r < R; ++r) {
-      const __m512 b = _mm512_set1_ps(qg[(i0 + r) * p.c + c]);
+      const __m512 b = _mm512_set1_ps(qr[r][c]);
       for (int v = 0; v < NV; ++v) acc[r][v] = _mm512_fmadd_ps(b, kv[v], acc[r][v]);
     }
   }
@@ -94,7 +101,7 @@ void ScoreTile(const Problem& p, const float* qg, const float* ktg, float* s, in
 
 // o[r, c0 + :16 NV] (+)= sum_{j in [j0, j1)} pr[r, j] v[j, c0 + :16 NV] for R queries.
 template <int R, int NV>
-void ValueTile(const Problem& p, const float* pr, int64_t ld, const float* vg, float* o, int64_t j0, int64_t j1,
+void ValueTile(const Problem& p, const float* pr, int64_t ld, const int32_t* krows, float* o, int64_t j0, int64_t j1,
                int64_t c0, __mmask16 last, bool first) {
   __m512 acc[R][NV];
   for (int r = 0; r < R; ++r)
@@ -103,7 +110,7 @@ void ValueTile(const Problem& p, const float* pr, int64_t ld, const float* vg, f
                         : (v < NV - 1 ? _mm512_loadu_ps(o + r * p.c + c0 + 16 * v)
                                       : _mm512_maskz_loadu_ps(last, o + r * p.c + c0 + 16 * v));
   for (int64_t j = j0; j < j1; ++j) {
-    const float* vr = vg + j * p.c + c0;
+    const float* vr = p.v + static_cast<int64_t>(krows[j]) * p.c + c0;
     __m512 vv[NV];
     for (int v = 0; v < NV - 1; ++v) vv[v] = _mm512_loadu_ps(vr + 16 * v);
     vv[NV - 1] = _mm512_maskz_loadu_ps(last, vr + 16 * (NV - 1));
@@ -121,59 +128,69 @@ void ValueTile(const Problem& p, const float* pr, int64_t ld, const float* vg, f
 
 // Dispatch on the run-time rows (1..kTileRows) and vectors (1..kTileVecs) of a tile.
 template <int R>
-void ScoreTileAny(const Problem& p, const float* qg, const float* ktg, float* s, int64_t ld, int64_t i0, int64_t j0,
-                  int64_t rows, int64_t width) {
+void ScoreTileAny(const Problem& p, const int32_t* qrows, const float* ktg, float* s, int64_t ld, int64_t i0,
+                  int64_t j0, int64_t rows, int64_t width) {
   if constexpr (R > 1) {
-    if (rows < R) return ScoreTileAny<R - 1>(p, qg, ktg, s, ld, i0, j0, rows, width);
+    if (rows < R) return ScoreTileAny<R - 1>(p, qrows, ktg, s, ld, i0, j0, rows, width);
   }
   const __mmask16 last = Mask(width - 16 * ((width + 15) / 16 - 1));
   switch ((width + 15) / 16) {
-    case 1: return ScoreTile<R, 1>(p, qg, ktg, s, ld, i0, j0, last);
-    case 2: return ScoreTile<R, 2>(p, qg, ktg, s, ld, i0, j0, last);
-    case 3: return ScoreTile<R, 3>(p, qg, ktg, s, ld, i0, j0, last);
-    default: return ScoreTile<R, 4>(p, qg, ktg, s, ld, i0, j0, last);
+    case 1: return ScoreTile<R, 1>(p, qrows, ktg, s, ld, i0, j0, last);
+    case 2: return ScoreTile<R, 2>(p, qrows, ktg, s, ld, i0, j0, last);
+    case 3: return ScoreTile<R, 3>(p, qrows, ktg, s, ld, i0, j0, last);
+    default: return ScoreTile<R, 4>(p, qrows, ktg, s, ld, i0, j0, last);
   }
 }
 
 template <int R>
-void ValueTileAny(const Problem& p, const float* pr, int64_t ld, const float* vg, float* o, int64_t j0, int64_t j1,
-                  int64_t c0, int64_t rows, int64_t width, bool first) {
+void ValueTileAny(const Problem& p, const float* pr, int64_t ld, const int32_t* krows, float* o, int64_t j0,
+                  int64_t j1, int64_t c0, int64_t rows, int64_t width, bool first) {
   if constexpr (R > 1) {
-    if (rows < R) return ValueTileAny<R - 1>(p, pr, ld, vg, o, j0, j1, c0, rows, width, first);
+    if (rows < R) return ValueTileAny<R - 1>(p, pr, ld, krows, o, j0, j1, c0, rows, width, first);
   }
   const __mmask16 last = Mask(width - 16 * ((width + 15) / 16 - 1));
   switch ((width + 15) / 16) {
-    case 1: return ValueTile<R, 1>(p, pr, ld, vg, o, j0, j1, c0, last, first);
-    case 2: return ValueTile<R, 2>(p, pr, ld, vg, o, j0, j1, c0, last, first);
-    case 3: return ValueTile<R, 3>(p, pr, ld, vg, o, j0, j1, c0, last, first);
-    default: return ValueTile<R, 4>(p, pr, ld, vg, o, j0, j1, c0, last, first);
+    case 1: return ValueTile<R, 1>(p, pr, ld, krows, o, j0, j1, c0, last, first);
+    case 2: return ValueTile<R, 2>(p, pr, ld, krows, o, j0, j1, c0, last, first);
+    case 3: return ValueTile<R, 3>(p, pr, ld, krows, o, j0, j1, c0, last, first);
+    default: return ValueTile<R, 4>(p, pr, ld, krows, o, j0, j1, c0, last, first);
   }
 }
 
-// k[g] (M, C) -> panels of 64 keys, (ceil(M / 64), C, 64), zero-padded.
+// Group g's keys (rows ki[g, :] of k) -> panels of 64 keys, (ceil(M / 64), C, 64), zero-padded.
 void PackKeys(const Problem& p, const float* k, int64_t g, float* dst) {
   constexpr int64_t pw = 16 * kTileVecs;
-  const float* src = k + g * p.m * p.c;
-  for (int64_t j0 = 0; j0 < p.m; j0 += pw, dst += p.c * pw, src += pw * p.c) {
+  const int32_t* rows = p.ki + g * p.m;
+  for (int64_t j0 = 0; j0 < p.m; j0 += pw, dst += p.c * pw) {
     const int64_t n = std::min(pw, p.m - j0);
     if (n < pw) std::fill(dst, dst + p.c * pw, 0.0f);
-    for (int64_t c0 = 0; c0 < p.c; c0 += 16)
-      for (int64_t j = 0; j < n; ++j)
-        for (int64_t c = c0; c < std::min(p.c, c0 + 16); ++c) dst[c * pw + j] = src[j * p.c + c];
+    for (int64_t j = 0; j < n; ++j) {
+      const float* src = k + static_cast<int64_t>(rows[j0 + j]) * p.c;
+      for (int64_t c = 0; c < p.c; ++c) dst[c * pw + j] = src[c];
+    }
   }
+}
+
+// This thread's scratch buffer `slot` (0, 1 or 2) of at least n floats, kept for the thread's next calls: no
+// allocation (nor, where glibc would mmap it, page faults) per task.
+float* Scratch(int slot, int64_t n) {
+  thread_local std::vector<float> buffers[3];
+  std::vector<float>& b = buffers[slot];
+  if (static_cast<int64_t>(b.size()) < n) b.resize(n);
+  return b.data();
 }
 
 // Queries [i0, i1) of group g (at most kRows), with its packed keys ktg; s is a (kRows, M) scratch block.
 void Block(const Problem& p, const float* ktg, int64_t g, int64_t i0, int64_t i1, float* s) {
   const int64_t rows = i1 - i0, ld = p.m;
-  const float* qg = p.q + g * p.l * p.c;
-  const float* vg = p.v + g * p.m * p.c;
+  const int32_t* qrows = p.qi + g * p.l;
+  const int32_t* krows = p.ki + g * p.m;
   constexpr int64_t tile_w = 16 * kTileVecs;
   for (int64_t jb = 0; jb < p.m; jb += kKeys) {
     const int64_t je = std::min(p.m, jb + kKeys);
     for (int64_t r0 = 0; r0 < rows; r0 += kTileRows)
       for (int64_t j0 = jb; j0 < je; j0 += tile_w)
-        ScoreTileAny<kTileRows>(p, qg, ktg, s + r0 * ld, ld, i0 + r0, j0, std::min<int64_t>(kTileRows, rows - r0),
+        ScoreTileAny<kTileRows>(p, qrows, ktg, s + r0 * ld, ld, i0 + r0, j0, std::min<int64_t>(kTileRows, rows - r0),
                                 std::min(tile_w, je - j0));
   }
   float inv[kRows];
@@ -201,46 +218,62 @@ void Block(const Problem& p, const float* ktg, int64_t g, int64_t i0, int64_t i1
     }
     inv[r] = 1.0f / _mm512_reduce_add_ps(sum);
   }
-  float* og = p.out + (g * p.l + i0) * p.c;
+  float* og = Scratch(2, kRows * p.c);  // the block's output rows, scattered to out at the end
   for (int64_t jb = 0; jb < p.m; jb += kKeys) {
     const int64_t je = std::min(p.m, jb + kKeys);
     for (int64_t r0 = 0; r0 < rows; r0 += kTileRows)
       for (int64_t c0 = 0; c0 < p.c; c0 += tile_w)
-        ValueTileAny<kTileRows>(p, s + r0 * ld, ld, vg, og + r0 * p.c, jb, je, c0,
+        ValueTileAny<kTileRows>(p, s + r0 * ld, ld, krows, og + r0 * p.c, jb, je, c0,
                                 std::min<int64_t>(kTileRows, rows - r0), std::min(tile_w, p.c - c0), jb == 0);
   }
   for (int64_t r = 0; r < rows; ++r) {
     const __m512 f = _mm512_set1_ps(inv[r]);
-    float* row = og + r * p.c;
+    const float* row = og + r * p.c;
+    float* dst = p.out + static_cast<int64_t>(qrows[i0 + r]) * p.c;
     for (int64_t c = 0; c < p.c; c += 16) {
       const __mmask16 k = Mask(p.c - c);
-      _mm512_mask_storeu_ps(row + c, k, _mm512_mul_ps(_mm512_maskz_loadu_ps(k, row + c), f));
+      _mm512_mask_storeu_ps(dst + c, k, _mm512_mul_ps(_mm512_maskz_loadu_ps(k, row + c), f));
     }
   }
 }
 
 ffi::Error Attention(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> q, ffi::Buffer<ffi::F32> k, ffi::Buffer<ffi::F32> v,
-                     ffi::Buffer<ffi::F32> mask, ffi::ResultBuffer<ffi::F32> out, float scale, bool masked,
-                     int64_t threads) {
-  const auto dq = q.dimensions(), dk = k.dimensions(), dv = v.dimensions(), dm = mask.dimensions(),
-             dout = out->dimensions();
-  if (dq.size() != 3 || dk.size() != 3 || dv.size() != 3 || dm.size() != 3 || dout.size() != 3)
-    return ffi::Error::InvalidArgument("attention: q, k, v, mask and out must be rank 3");
-  Problem p{dq[0], dq[1], dk[1], dq[2], dm[0], scale, masked, q.typed_data(), v.typed_data(),
-            mask.typed_data(), out->typed_data()};
-  if (dk[0] != p.g || dv[0] != p.g || dk[2] != p.c || dv[1] != p.m || dv[2] != p.c || dout[0] != p.g ||
-      dout[1] != p.l || dout[2] != p.c || p.m < 1 ||
-      (masked && (p.w < 1 || p.g % p.w != 0 || dm[1] != p.l || dm[2] != p.m)))
-    return ffi::Error::InvalidArgument("attention: shapes q (G, L, C), k, v (G, M, C), mask (W, L, M) do not agree");
+                     ffi::Buffer<ffi::S32> qi, ffi::Buffer<ffi::S32> ki, ffi::Buffer<ffi::F32> mask,
+                     ffi::ResultBuffer<ffi::F32> out, float scale, bool masked, int64_t threads) {
+  const auto dq = q.dimensions(), dk = k.dimensions(), dv = v.dimensions(), dqi = qi.dimensions(),
+             dki = ki.dimensions(), dm = mask.dimensions(), dout = out->dimensions();
+  if (dq.size() != 2 || dk.size() != 2 || dv.size() != 2 || dqi.size() != 2 || dki.size() != 2 || dm.size() != 3 ||
+      dout.size() != 2)
+    return ffi::Error::InvalidArgument("attention: q, k, v, out must be rank 2, qi, ki rank 2, mask rank 3");
+  Problem p{dqi[0], dqi[1], dki[1], dq[1], dm[0], scale, masked, q.typed_data(), v.typed_data(),
+            qi.typed_data(), ki.typed_data(), mask.typed_data(), out->typed_data()};
+  const int64_t nq = dq[0], nk = dk[0];
+  if (dki[0] != p.g || dk[1] != p.c || dv[0] != nk || dv[1] != p.c || dout[0] != nq || dout[1] != p.c ||
+      p.g * p.l != nq || p.m < 1 || (masked && (p.w < 1 || p.g % p.w != 0 || dm[1] != p.l || dm[2] != p.m)))
+    return ffi::Error::InvalidArgument(
+        "attention: shapes q, out (Nq, C), k, v (Nk, C), qi (G, L) with G L = Nq, ki (G, M), mask (W, L, M) do "
+        "not agree");
+  for (int64_t t = 0; t < p.g * p.m; ++t)
+    if (p.ki[t] < 0 || p.ki[t] >= nk) return ffi::Error::InvalidArgument("attention: a key row is outside k");
+  {
+    std::vector<bool> seen(nq, false);  // every output row written exactly once
+    for (int64_t t = 0; t < nq; ++t) {
+      const int32_t r = p.qi[t];
+      if (r < 0 || r >= nq || seen[r])
+        return ffi::Error::InvalidArgument("attention: qi must list every query row exactly once");
+      seen[r] = true;
+    }
+  }
   if (p.g == 0 || p.l == 0 || p.c == 0) return ffi::Error::Success();
   const float* kp = k.typed_data();
   const int64_t packed = Panels(p.m) * p.c * 16 * kTileVecs;  // floats of one group's packed keys
   if (p.l * p.m <= kGroupScores) {
     // Small groups (windows): one task per group, its packed keys and scores in the task's own buffers.
     ParallelFor(pool, p.g, threads, [&](int64_t g) {
-      std::unique_ptr<float[]> kt(new float[packed]), s(new float[kRows * p.m]);
-      PackKeys(p, kp, g, kt.get());
-      for (int64_t i0 = 0; i0 < p.l; i0 += kRows) Block(p, kt.get(), g, i0, std::min(p.l, i0 + kRows), s.get());
+      float* kt = Scratch(0, packed);
+      float* s = Scratch(1, kRows * p.m);
+      PackKeys(p, kp, g, kt);
+      for (int64_t i0 = 0; i0 < p.l; i0 += kRows) Block(p, kt, g, i0, std::min(p.l, i0 + kRows), s);
     });
     return ffi::Error::Success();
   }
@@ -250,8 +283,7 @@ ffi::Error Attention(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> q, ffi::Buffer<
   const int64_t blocks = (p.l + kRows - 1) / kRows;
   ParallelFor(pool, p.g * blocks, threads, [&](int64_t t) {
     const int64_t g = t / blocks, i0 = (t % blocks) * kRows;
-    std::unique_ptr<float[]> s(new float[kRows * p.m]);
-    Block(p, kt.get() + g * packed, g, i0, std::min(p.l, i0 + kRows), s.get());
+    Block(p, kt.get() + g * packed, g, i0, std::min(p.l, i0 + kRows), Scratch(1, kRows * p.m));
   });
   return ffi::Error::Success();
 }
@@ -264,6 +296,8 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(EmatchAttentionF32, Attention,
                                   .Arg<ffi::Buffer<ffi::F32>>()
                                   .Arg<ffi::Buffer<ffi::F32>>()
                                   .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::S32>>()
+                                  .Arg<ffi::Buffer<ffi::S32>>()
                                   .Arg<ffi::Buffer<ffi::F32>>()
                                   .Ret<ffi::Buffer<ffi::F32>>()
                                   .Attr<float>("scale")
