@@ -8,7 +8,11 @@ source                     handler, registered as                           call
                            ``ematch_jax_conv_weight_grad_f32``
 ``local_correlation.cc``   ``EmatchLocalCorrelationF32`` and its backward,  :mod:`ematch_jax.correlation`
                            ``ematch_jax_local_correlation_f32`` (``_bwd``)
+``attention.cc``           ``EmatchAttentionF32``,                          :mod:`ematch_jax.model.attention`
+                           ``ematch_jax_attention_f32``                     (inference only)
 =========================  ===============================================  ==========================================
+
+``parallel.h``: the thread-pool loop the kernels share.
 
 Build: ``c++ -O3 -std=c++17 -mavx512f -mfma -shared -fPIC`` with jaxlib's FFI headers, into
 ``$EMATCH_JAX_CACHE`` (default ``~/.cache/ematch_jax``; a folder under the temporary folder where
