@@ -19,19 +19,18 @@
 // does not change the result, so the same inputs give the same bits on any number of threads.
 //
 // Threads: the calling thread and up to (threads - 1) tasks on XLA's own CPU thread pool claim parts
-// from an atomic counter. A task that starts late finds nothing left and returns; the caller only
-// waits for parts that a running thread has claimed, so the call cannot deadlock.
+// (parallel.h's ParallelFor, which cannot deadlock).
 #include <immintrin.h>
 
 #include <algorithm>
-#include <atomic>
 #include <cstdint>
 #include <memory>
-#include <thread>
 
+#include "parallel.h"
 #include "xla/ffi/api/ffi.h"
 
 namespace ffi = xla::ffi;
+using ematch_native::ParallelFor;
 
 namespace {
 
@@ -142,30 +141,6 @@ void Band(const Geometry& g, const float* x, const float* dy, float* dw, int64_t
   }
 }
 
-struct Job {
-  Geometry g;
-  const float* x;
-  const float* dy;
-  float* out;                        // part 0's sum
-  int64_t rows, bands_per_image, bands, parts, size;
-  std::unique_ptr<float[]> partial;  // (parts - 1) x size: the other parts' sums
-  std::atomic<int64_t> next{0};
-  std::atomic<int64_t> done{0};
-};
-
-void RunParts(Job& job) {
-  for (int64_t p; (p = job.next.fetch_add(1, std::memory_order_relaxed)) < job.parts;) {
-    float* acc = p == 0 ? job.out : job.partial.get() + (p - 1) * job.size;
-    std::fill(acc, acc + job.size, 0.0f);
-    const int64_t b0 = p * job.bands / job.parts, b1 = (p + 1) * job.bands / job.parts;
-    for (int64_t b = b0; b < b1; ++b) {
-      const int64_t n = b / job.bands_per_image, r = b % job.bands_per_image;
-      Band(job.g, job.x, job.dy, acc, n, r * job.rows, std::min(job.g.ho, (r + 1) * job.rows));
-    }
-    job.done.fetch_add(1, std::memory_order_release);
-  }
-}
-
 ffi::Error WeightGrad(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> dy,
                       ffi::ResultBuffer<ffi::F32> dw, int64_t sh, int64_t sw, int64_t ph, int64_t pw,
                       int64_t rows, int64_t threads) {
@@ -182,10 +157,6 @@ ffi::Error WeightGrad(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> x, ffi::Buffer
     std::fill(out, out + size, 0.0f);
     return ffi::Error::Success();
   }
-  auto job = std::make_shared<Job>();
-  job->g = g;
-  job->x = x.typed_data();
-  job->dy = dy.typed_data();
   if (rows == 0) {
     // A band's x rows (rows * sh + kh - sh of them) in about 600 KB of L2, 1 to 4 rows; for 1x1 kernels
     // its dy rows too (each tile streams both once; 1x1 256 -> 1024 at 2x72x96: 166 -> 250 GFLOP/s).
@@ -194,19 +165,21 @@ ffi::Error WeightGrad(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> x, ffi::Buffer
     rows = std::clamp<int64_t>((600 * 1024 - (g.kh - g.sh) * x_row) / std::max<int64_t>(g.sh * x_row + dy_row, 1),
                                1, 4);
   }
-  job->out = out;
-  job->rows = rows;
-  job->bands_per_image = (g.ho + rows - 1) / rows;
-  job->bands = g.n * job->bands_per_image;
-  job->parts = std::min(kParts, job->bands);
-  job->size = size;
-  job->partial.reset(new float[(job->parts - 1) * size]);
-  const int64_t helpers = std::min({std::max<int64_t>(pool.num_threads(), 1) - 1, threads - 1, job->parts - 1});
-  for (int64_t t = 0; t < helpers; ++t) pool.Schedule([job] { RunParts(*job); });
-  RunParts(*job);
-  while (job->done.load(std::memory_order_acquire) < job->parts) std::this_thread::yield();
-  for (int64_t p = 1; p < job->parts; ++p) {
-    const float* src = job->partial.get() + (p - 1) * size;
+  const float* xp = x.typed_data();
+  const float* dyp = dy.typed_data();
+  const int64_t bands_per_image = (g.ho + rows - 1) / rows, bands = g.n * bands_per_image;
+  const int64_t parts = std::min(kParts, bands);
+  std::unique_ptr<float[]> partial(new float[(parts - 1) * size]);  // the other parts' sums
+  ParallelFor(pool, parts, threads, [&](int64_t p) {
+    float* acc = p == 0 ? out : partial.get() + (p - 1) * size;
+    std::fill(acc, acc + size, 0.0f);
+    for (int64_t b = p * bands / parts; b < (p + 1) * bands / parts; ++b) {
+      const int64_t n = b / bands_per_image, r = b % bands_per_image;
+      Band(g, xp, dyp, acc, n, r * rows, std::min(g.ho, (r + 1) * rows));
+    }
+  });
+  for (int64_t p = 1; p < parts; ++p) {
+    const float* src = partial.get() + (p - 1) * size;
     for (int64_t k = 0; k < size; ++k) out[k] += src[k];
   }
   return ffi::Error::Success();
