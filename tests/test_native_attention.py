@@ -1,4 +1,5 @@
-"""The native CPU attention kernel (ematch_jax/native/attention.cc) against XLA's softmax attention."""
+"""The native CPU attention kernels (ematch_jax/native/attention.cc), forward and backward, against XLA's
+softmax attention."""
 import math
 
 import chex
@@ -51,11 +52,61 @@ def _text(fn, *args):
     return jax.jit(fn).lower(*args).as_text()
 
 
+@pytest.mark.parametrize("g,l,m,c,w", [
+    (1, 1, 1, 1, 0),
+    (3, 7, 11, 5, 0),         # tile remainders
+    (4, 50, 70, 20, 2),       # masked
+    (2, 97, 129, 33, 0),      # query blocks of 48 and a partial one
+    (2, 400, 400, 16, 0),     # a large group: query blocks in 8 fixed parts, added in order
+    (2, 390, 370, 24, 1),     # a large masked group, parts of unequal block counts
+])
+def test_kernel_gradients_equal_float64_reference(g, l, m, c, w):
+    """The backward kernel (recomputing P from the forward's log-sum-exp) against float64 XLA autodiff
+    of the same attention, rows shuffled; the same bits on every call."""
+    need_native_kernels()
+    rng = np.random.default_rng(2)
+    q, k = (jnp.asarray(rng.normal(size=(n, c)) * 2, jnp.float32) for n in (g * l, g * m))
+    v = jnp.asarray(rng.normal(size=(g * m, c)), jnp.float32)
+    ct = jnp.asarray(rng.normal(size=(g * l, c)), jnp.float32)
+    mask = np.where(rng.random((w, l, m)) < 0.3, -100.0, 0.0).astype(np.float32) if w else None
+    qr = rng.permutation(g * l).astype(np.int32).reshape(g, l)
+    kr = rng.permutation(g * m).astype(np.int32).reshape(g, m)
+    grad = jax.jit(jax.grad(lambda *a: jnp.vdot(A._native_attention(*a, qr, kr, mask), ct), argnums=(0, 1, 2)))
+    assert A.NATIVE_BWD_TARGET in grad.lower(q, k, v).as_text()
+    ours = grad(q, k, v)
+    with jax.enable_x64(True):
+        m64 = None if mask is None else mask.astype(np.float64)
+        ref = jax.grad(lambda *a: jnp.vdot(A._rows_attention(*a, qr, kr, m64), jnp.asarray(ct, jnp.float64)),
+                       argnums=(0, 1, 2))(*(jnp.asarray(t, jnp.float64) for t in (q, k, v)))
+    for a, b in zip(ours, ref):
+        chex.assert_type(a, jnp.float32)
+        np.testing.assert_allclose(a, b, atol=1e-5 * max(1.0, float(np.max(np.abs(b)))), rtol=1e-4)
+    for a, b in zip(ours, grad(q, k, v)):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_gradients_without_one_group_per_key_are_xlas():
+    """Key rows shared by several groups (or not listed): the backward kernel does not apply, and the
+    derivatives are XLA's for the same row tables."""
+    need_native_kernels()
+    rng = np.random.default_rng(3)
+    q = jnp.asarray(rng.normal(size=(12, 8)), jnp.float32)
+    k, v = (jnp.asarray(rng.normal(size=(10, 8)), jnp.float32) for _ in range(2))
+    qr = np.arange(12, dtype=np.int32).reshape(3, 4)
+    kr = np.array([[0, 1, 2], [2, 3, 4], [7, 8, 9]], np.int32)  # row 2 twice, rows 5 and 6 never
+    loss = lambda f: lambda *a: jnp.sum(jnp.sin(f(*a, qr, kr)))  # noqa: E731
+    grad = jax.grad(loss(A._native_attention), argnums=(0, 1, 2))
+    assert A.NATIVE_BWD_TARGET not in _text(grad, q, k, v)
+    for a, b in zip(jax.jit(grad)(q, k, v), jax.jit(jax.grad(loss(A._rows_attention), argnums=(0, 1, 2)))(q, k, v)):
+        np.testing.assert_allclose(a, b, atol=1e-6, rtol=1e-5)
+    np.testing.assert_array_equal(jax.jit(grad)(q, k, v)[1][5:7], 0)
+
+
 @pytest.mark.parametrize("shift", [False, True])
-def test_model_attention_uses_kernel_for_inference_only(shift):
-    """window_attention / full_attention evaluate with the kernel (XLA's values to float32 rounding);
-    their gradients are XLA's own, bit for bit, with no kernel in the program; native.disabled() or
-    float64 give XLA's programs back."""
+def test_model_attention_uses_kernels(shift, monkeypatch):
+    """window_attention / full_attention run forward and backward with the kernels (XLA's values and
+    gradients to float32 rounding); with NATIVE_BACKWARD off their gradients are XLA's own programs,
+    bit for bit; native.disabled() or float64 give XLA's programs back."""
     need_native_kernels()
     rng = np.random.default_rng(1)
     q, k, v = (jnp.asarray(rng.normal(size=(2, 16, 24, 32)), jnp.float32) for _ in range(3))
@@ -64,14 +115,22 @@ def test_model_attention_uses_kernel_for_inference_only(shift):
     flat = tuple(t.reshape(2, -1, 32) for t in (q, k, v))
     full = lambda *a: A.full_attention(*a)  # noqa: E731
     xla_full = lambda *a: A.full_attention(*a, chunk_rows=None)  # noqa: E731
+    loss = lambda f: lambda *a: jnp.sum(jnp.sin(f(*a)))  # noqa: E731
     for ours, xla, args in ((win, xla_win, (q, k, v)), (full, xla_full, flat)):
         np.testing.assert_allclose(jax.jit(ours)(*args), jax.jit(xla)(*args), atol=2e-6, rtol=1e-5)
         assert A.NATIVE_TARGET in _text(ours, *args)
-        loss = lambda f: lambda *a: jnp.sum(jnp.sin(f(*a)))  # noqa: E731
-        grad = jax.grad(loss(ours), argnums=(0, 1, 2))
-        assert A.NATIVE_TARGET not in _text(grad, *args)
-        for a, b in zip(jax.jit(grad)(*args), jax.jit(jax.grad(loss(xla), argnums=(0, 1, 2)))(*args)):
-            np.testing.assert_allclose(a, b, atol=1e-6, rtol=1e-6)
+        grad, xla_grad = (jax.grad(loss(f), argnums=(0, 1, 2)) for f in (ours, xla))
+        assert A.NATIVE_BWD_TARGET in _text(grad, *args)
+        want = jax.jit(xla_grad)(*args)
+        for a, b in zip(jax.jit(grad)(*args), want):
+            np.testing.assert_allclose(a, b, atol=2e-6, rtol=1e-5)
+        with monkeypatch.context() as mp:
+            mp.setattr(A, "NATIVE_BACKWARD", False)
+            grad = jax.grad(loss(ours), argnums=(0, 1, 2))  # a new function: traced afresh
+            text = _text(grad, *args)
+            assert A.NATIVE_BWD_TARGET not in text and A.NATIVE_TARGET not in text
+            for a, b in zip(jax.jit(grad)(*args), want):
+                np.testing.assert_allclose(a, b, atol=1e-6, rtol=1e-6)
         with native.disabled():
             assert A.NATIVE_TARGET not in _text(lambda *a: ours(*a), *args)
         with jax.enable_x64(True):
@@ -103,3 +162,11 @@ def test_kernel_refuses_inconsistent_shapes_and_rows():
         run(q, q, q, rows, rows + 1)
     with pytest.raises(Exception, match="exactly once"):
         run(q, q, q, np.zeros((4, 5), np.int32), rows)
+    # the backward kernel itself refuses key tables that give a key to no group or to two
+    like = jax.ShapeDtypeStruct(q.shape, q.dtype)
+    bwd = jax.ffi.ffi_call(A.NATIVE_BWD_TARGET, (like, like, like))
+    keys = rows.copy()
+    keys[0, 0] = 1
+    with pytest.raises(Exception, match="every key row exactly once"):
+        jax.block_until_ready(bwd(q, q, q, rows, keys, jnp.zeros((1, 1, 1), jnp.float32), q, q[:, 0], q,
+                                  scale=np.float32(1), masked=False, threads=np.int64(1)))

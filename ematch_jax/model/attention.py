@@ -25,13 +25,18 @@ QUERY_CHUNK_ROWS = 320
 
 
 NATIVE_TARGET = "ematch_jax_attention_f32"
+NATIVE_BWD_TARGET = "ematch_jax_attention_bwd_f32"
 NATIVE_THREADS = 16  # at most this many threads (the caller's and XLA's pool threads) per call
+#: Whether the native attention's derivatives come from the native backward kernel (True) or from
+#: XLA's programs for the same attention (False: the forward pass of training is then XLA's too).
+NATIVE_BACKWARD = True
 
 
 def native_applies(q: jax.Array) -> bool:
-    """Whether attention on ``q`` evaluates with the native kernel (``ematch_jax/native/attention.cc``):
-    on CPU, float32, where :func:`ematch_jax.native.available`. Only the plain (undifferentiated)
-    evaluation does (inference): under ``jax.grad`` the forward and backward passes stay XLA's.
+    """Whether attention on ``q`` runs with the native kernels (``ematch_jax/native/attention.cc``):
+    on CPU, float32, where :func:`ematch_jax.native.available`. The forward kernel also returns each
+    query's log-sum-exp; the backward kernel recomputes the probabilities from it block by block
+    (flash-attention style), so neither pass writes a score matrix to memory.
 
     Why: XLA:CPU runs the score, softmax and weighting as separate kernels through memory; the fused
     kernel keeps a block of scores in L2. At 1/8 of 480x640, (2, 4800, 4800, 128): 180-190 -> 142-147 ms
@@ -40,18 +45,62 @@ def native_applies(q: jax.Array) -> bool:
     return q.dtype == jnp.float32 and jax.default_backend() == "cpu" and native.available()
 
 
+def _rows_attention(q, k, v, q_rows, k_rows, mask=None):
+    """XLA's attention on feature rows, the contract of :func:`_native_attention` (gathers and a scatter)."""
+    g, l = q_rows.shape
+    m, c = k_rows.shape[1], q.shape[-1]
+    s = jnp.einsum("glc,gmc->glm", q[q_rows], k[k_rows]) / math.sqrt(c)
+    s = s.astype(jnp.promote_types(s.dtype, jnp.float32))
+    if mask is not None:
+        s = (s.reshape(g // mask.shape[0], mask.shape[0], l, m) + jnp.asarray(mask, s.dtype)).reshape(s.shape)
+    out = jnp.einsum("glm,gmc->glc", jax.nn.softmax(s, axis=-1).astype(v.dtype), v[k_rows])
+    return jnp.zeros_like(q).at[q_rows.reshape(-1)].set(out.reshape(-1, c))
+
+
 def _native_attention(q, k, v, q_rows, k_rows, mask=None):
-    """The kernel on feature rows: ``q (Nq, C)``, ``k, v (Nk, C)``; ``q_rows (G, L)``, ``k_rows (G, M)``
-    int32, the rows of group ``g``'s queries and keys (``q_rows`` lists every row of ``q`` once);
-    ``mask (W, L, M)`` added to group ``g``'s scores as ``mask[g % W]`` (or None). Returns ``(Nq, C)``:
-    row ``q_rows[g, i]`` is that query's attention over its group's keys, scale ``1/sqrt(C)``."""
+    """The kernels on feature rows: ``q (Nq, C)``, ``k, v (Nk, C)``; ``q_rows (G, L)``, ``k_rows (G, M)``
+    int32 arrays (numpy: they are part of the program), the rows of group ``g``'s queries and keys
+    (``q_rows`` lists every row of ``q`` once); ``mask (W, L, M)`` added to group ``g``'s scores as
+    ``mask[g % W]`` (or None). Returns ``(Nq, C)``: row ``q_rows[g, i]`` is that query's attention over
+    its group's keys, scale ``1/sqrt(C)``.
+
+    Differentiable (reverse mode): with the native backward kernel where :data:`NATIVE_BACKWARD` and
+    ``k_rows`` lists every row of ``k`` once (each key in one group: windows, or images), else with
+    XLA's derivatives of :func:`_rows_attention`.
+    """
     if not native.available():
         raise RuntimeError(f"ematch_jax/model/attention.py: native kernels not available ({native.unavailable_reason()})")
-    call = jax.ffi.ffi_call(NATIVE_TARGET, jax.ShapeDtypeStruct(q.shape, q.dtype), vmap_method="sequential")
-    m = jnp.zeros((1, 1, 1), jnp.float32) if mask is None else jnp.asarray(mask, jnp.float32)
-    return call(q, k, v, jnp.asarray(q_rows, jnp.int32), jnp.asarray(k_rows, jnp.int32), m,
-                scale=np.float32(1 / math.sqrt(q.shape[-1])), masked=mask is not None,
-                threads=np.int64(NATIVE_THREADS))
+    q_rows, k_rows = np.asarray(q_rows, np.int32), np.asarray(k_rows, np.int32)
+    m = np.zeros((1, 1, 1), np.float32) if mask is None else np.asarray(mask, np.float32)
+    attrs = dict(scale=np.float32(1 / math.sqrt(q.shape[-1])), masked=mask is not None,
+                 threads=np.int64(NATIVE_THREADS))
+    like = lambda t: jax.ShapeDtypeStruct(t.shape, t.dtype)  # noqa: E731
+
+    def forward(q_, k_, v_):  # (out, lse): lse (Nq,) each query's log-sum-exp of its masked, scaled scores
+        call = jax.ffi.ffi_call(NATIVE_TARGET, (like(q_), jax.ShapeDtypeStruct(q_.shape[:1], jnp.float32)),
+                                vmap_method="sequential")
+        return call(q_, k_, v_, q_rows, k_rows, m, **attrs)
+
+    keys_once = k_rows.size == k.shape[0] and np.array_equal(np.sort(k_rows, axis=None), np.arange(k.shape[0]))
+    if not (NATIVE_BACKWARD and keys_once):
+        xla = lambda q_, k_, v_: _rows_attention(q_, k_, v_, q_rows, k_rows, mask)  # noqa: E731
+        return _native_primal(xla, lambda *a: forward(*a)[0])(q, k, v)
+
+    @jax.custom_vjp
+    def attention(q_, k_, v_):
+        return forward(q_, k_, v_)[0]
+
+    def fwd(q_, k_, v_):
+        out, lse = forward(q_, k_, v_)
+        return out, (q_, k_, v_, out, lse)
+
+    def bwd(res, g):
+        q_, k_, v_, out, lse = res
+        call = jax.ffi.ffi_call(NATIVE_BWD_TARGET, (like(q_), like(k_), like(v_)), vmap_method="sequential")
+        return tuple(call(q_, k_, v_, q_rows, k_rows, m, out, lse, g.astype(jnp.float32), **attrs))
+
+    attention.defvjp(fwd, bwd)
+    return attention(q, k, v)
 
 
 def _native_full_attention(q, k, v):
@@ -96,6 +145,8 @@ def full_attention(q: jax.Array, k: jax.Array, v: jax.Array, *, chunk_rows: int 
     whole matrix in one kernel); ``None`` or 0: one pass.
     """
     if chunk_rows == -1 and native_applies(q):
+        if NATIVE_BACKWARD:
+            return _native_full_attention(q, k, v)
         return _native_primal(lambda q_, k_, v_: full_attention(q_, k_, v_, chunk_rows=QUERY_CHUNK_ROWS),
                               _native_full_attention)(q, k, v)
     if chunk_rows == -1:
@@ -150,14 +201,17 @@ def window_attention(q: jax.Array, k: jax.Array, v: jax.Array, *, splits: int,
     """Attention inside ``splits x splits`` windows; ``q, k, v (B, H, W, C)`` -> ``(B, H, W, C)``.
 
     With ``shift``: roll by ``-(window // 2)`` on both axes, add the -100 mask, roll back.
-    ``use_native`` (default: :func:`native_applies`): evaluate with the native kernel (derivatives
-    XLA's).
+    ``use_native`` (default: :func:`native_applies`): the native kernels (with :data:`NATIVE_BACKWARD`
+    False: derivatives XLA's).
     """
     if use_native is None:
         use_native = native_applies(q)
     if use_native:
         def run(q_, k_, v_):
             return _window_attention_native(q_, k_, v_, splits=splits, shift=shift)
+
+        if NATIVE_BACKWARD:
+            return run(q, k, v)
 
         def xla(q_, k_, v_):
             return window_attention(q_, k_, v_, splits=splits, shift=shift, use_native=False)

@@ -8,8 +8,8 @@ source                     handler, registered as                           call
                            ``ematch_jax_conv_weight_grad_f32``
 ``local_correlation.cc``   ``EmatchLocalCorrelationF32`` and its backward,  :mod:`ematch_jax.correlation`
                            ``ematch_jax_local_correlation_f32`` (``_bwd``)
-``attention.cc``           ``EmatchAttentionF32``,                          :mod:`ematch_jax.model.attention`
-                           ``ematch_jax_attention_f32``                     (inference only)
+``attention.cc``           ``EmatchAttentionF32`` and its backward,         :mod:`ematch_jax.model.attention`
+                           ``ematch_jax_attention_f32`` (``_bwd``)
 =========================  ===============================================  ==========================================
 
 ``parallel.h``: the thread-pool loop the kernels share.
@@ -53,6 +53,7 @@ TARGETS = {
     "ematch_jax_local_correlation_f32": "EmatchLocalCorrelationF32",
     "ematch_jax_local_correlation_bwd_f32": "EmatchLocalCorrelationBwdF32",
     "ematch_jax_attention_f32": "EmatchAttentionF32",
+    "ematch_jax_attention_bwd_f32": "EmatchAttentionBwdF32",
 }
 FLAGS = ("-O3", "-std=c++17", "-mavx512f", "-mfma", "-shared", "-fPIC")
 

@@ -8,14 +8,26 @@
 // windows; W windows per image, groups image-major). Built and loaded by ematch_jax/native/__init__.py; called
 // from ematch_jax/model/attention.py, which says why.
 //
-// Work: tasks of (group, block of kRows queries), claimed by the calling thread and up to (threads - 1)
-// tasks on XLA's thread pool; a small group (a window: at most kGroupScores scores) is one task. Keys are
-// first transposed into panels of 64 keys, (C, 64) each, so that a score tile streams one contiguous
-// panel (a small group's into its task's own buffer, which stays in L2). A task computes its (kRows, M) score block (in L2) in tiles of 6 queries x 64 keys
-// (24 AVX-512 accumulators, key blocks of kKeys reused across the query tiles), takes each row's max,
-// exponent and sum, then accumulates P v in tiles of 6 queries x 64 channels over the same key blocks
-// and divides by the sums. Every output is one fixed sequence of float32 operations: the same bits on
-// any number of threads.
+// The forward handler also returns lse (Nq,), each query's log-sum-exp of its masked, scaled scores; the
+// backward handler takes q, k, v, out, lse and dout and returns dq, dk, dv (flash-attention style: the
+// probabilities are recomputed block by block from lse, never stored). It needs ki to list every key row
+// exactly once (windows; images), so that each key's gradient comes from one group.
+//
+// Forward work: tasks of (group, block of kRows queries), claimed by the calling thread and up to
+// (threads - 1) tasks on XLA's thread pool; a small group (a window: at most kGroupScores scores) is one
+// task. Keys are first transposed into panels of 64 keys, (C, 64) each, so that a score tile streams one
+// contiguous panel (a small group's into its task's own buffer, which stays in L2). A task computes its
+// (kRows, M) score block (in L2) in tiles of 6 queries x 64 keys (24 AVX-512 accumulators, key blocks of
+// kKeys reused across the query tiles), takes each row's max, exponent and sum, then accumulates P v in
+// tiles of 6 queries x 64 channels over the same key blocks and divides by the sums.
+//
+// Backward work, per block of kRows queries: S = q k^T again (k packed as above), P = exp(S + mask - lse),
+// dP = dout v^T (v packed likewise), dS = scale P (dP - rowsum(dout * out)); dq = dS k for the block, and
+// P^T dout, dS^T q added to the group's (M, C) dv, dk accumulators (5 products, no score matrix in
+// memory). A small group is one task; a larger group's blocks are split into kParts fixed parts, each
+// with its own accumulators, which are added in part order at the end.
+//
+// Every output is one fixed sequence of float32 operations: the same bits on any number of threads.
 #include <immintrin.h>
 
 #include <algorithm>
@@ -27,6 +39,10 @@
 #include "parallel.h"
 #include "xla/ffi/api/ffi.h"
 
+// Unroll the fixed-count loops over a tile's rows and vectors early, so that the compiler keeps the
+// accumulator arrays in registers (left to itself, GCC 12 keeps them in memory: half the speed).
+#define EMATCH_UNROLL _Pragma("GCC unroll 16")
+
 namespace ffi = xla::ffi;
 using ematch_native::ParallelFor;
 
@@ -34,23 +50,22 @@ namespace {
 
 constexpr int kTileRows = 6;   // queries per micro-tile
 constexpr int kTileVecs = 4;   // 16-float vectors per micro-tile row: 64 keys or channels
+constexpr int64_t kPanel = 16 * kTileVecs;  // keys per packed panel
 constexpr int64_t kRows = 48;  // queries per task
 constexpr int64_t kKeys = 256; // keys per block
 constexpr int64_t kGroupScores = 128 * 1024;  // groups with at most this many scores run as one task
+constexpr int64_t kParts = 8;  // backward of a larger group: its query blocks in this many fixed parts
 
-struct Problem {
-  int64_t g, l, m, c, w;
-  float scale;
-  bool masked;
-  const float* q;
-  const float* v;
-  const int32_t* qi;
-  const int32_t* ki;
-  const float* mask;
-  float* out;
+// Feature rows through a row table: row i is base + rows[i] * c.
+struct Rows {
+  const float* base;
+  const int32_t* rows;
+  int64_t c;
+  const float* operator[](int64_t i) const { return base + static_cast<int64_t>(rows[i]) * c; }
+  Rows From(int64_t i) const { return Rows{base, rows + i, c}; }
 };
 
-inline int64_t Panels(int64_t m) { return (m + 16 * kTileVecs - 1) / (16 * kTileVecs); }
+inline int64_t Panels(int64_t m) { return (m + kPanel - 1) / kPanel; }
 
 inline __mmask16 Mask(int64_t n) { return n >= 16 ? static_cast<__mmask16>(0xFFFF) : static_cast<__mmask16>((1u << n) - 1u); }
 
@@ -72,219 +87,403 @@ inline __m512 ExpNonPositive(__m512 x) {
   return _mm512_scalef_ps(p, n);
 }
 
-// s[r, j0 + :16 NV] = scale * q[i0 + r, :] . kt[:, j0 + :16 NV] for R queries (last vector `last`-masked).
+// s[r * ld + j0 + :16 NV] = scale * a[i0 + r] . panels[:, j0 + :16 NV] for R rows of a (last vector
+// `last`-masked); panels: (ceil(M / 64), C, 64), j0 a multiple of 64.
 template <int R, int NV>
-void ScoreTile(const Problem& p, const int32_t* qrows, const float* ktg, float* s, int64_t ld, int64_t i0, int64_t j0,
+void ScoreTile(Rows a, const float* panels, float scale, float* s, int64_t ld, int64_t i0, int64_t j0,
                __mmask16 last) {
-  const float* qr[R];
-  for (int r = 0; r < R; ++r) qr[r] = p.q + static_cast<int64_t>(qrows[i0 + r]) * p.c;
+  const float* ar[R];
+  EMATCH_UNROLL for (int r = 0; r < R; ++r) ar[r] = a[i0 + r];
   __m512 acc[R][NV];
-  for (int r = 0; r < R; ++r)
-    for (int v = 0; v < NV; ++v) acc[r][v] = _mm512_setzero_ps();
-  for (int64_t c = 0; c < p.c; ++c) {
-    const float* kr = ktg + ((j0 / (16 * kTileVecs)) * p.c + c) * (16 * kTileVecs);
+  EMATCH_UNROLL for (int r = 0; r < R; ++r)
+    EMATCH_UNROLL for (int v = 0; v < NV; ++v) acc[r][v] = _mm512_setzero_ps();
+  const int64_t n = a.c;
+  const float* kp = panels + (j0 / kPanel) * n * kPanel;
+  for (int64_t c = 0; c < n; ++c) {
+    const float* kr = kp + c * kPanel;
     __m512 kv[NV];
-    for (int v = 0; v < NV - 1; ++v) kv[v] = _mm512_loadu_ps(kr + 16 * v);
+    EMATCH_UNROLL for (int v = 0; v < NV - 1; ++v) kv[v] = _mm512_loadu_ps(kr + 16 * v);
     kv[NV - 1] = _mm512_maskz_loadu_ps(last, kr + 16 * (NV - 1));
-    for (int r = 0; r < R; ++r) {
-      const __m512 b = _mm512_set1_ps(qr[r][c]);
-      for (int v = 0; v < NV; ++v) acc[r][v] = _mm512_fmadd_ps(b, kv[v], acc[r][v]);
+    EMATCH_UNROLL for (int r = 0; r < R; ++r) {
+      const __m512 b = _mm512_set1_ps(ar[r][c]);
+      EMATCH_UNROLL for (int v = 0; v < NV; ++v) acc[r][v] = _mm512_fmadd_ps(b, kv[v], acc[r][v]);
     }
   }
-  const __m512 sc = _mm512_set1_ps(p.scale);
-  for (int r = 0; r < R; ++r) {
+  const __m512 sc = _mm512_set1_ps(scale);
+  EMATCH_UNROLL for (int r = 0; r < R; ++r) {
     float* row = s + r * ld + j0;
-    for (int v = 0; v < NV - 1; ++v) _mm512_storeu_ps(row + 16 * v, _mm512_mul_ps(acc[r][v], sc));
+    EMATCH_UNROLL for (int v = 0; v < NV - 1; ++v) _mm512_storeu_ps(row + 16 * v, _mm512_mul_ps(acc[r][v], sc));
     _mm512_mask_storeu_ps(row + 16 * (NV - 1), last, _mm512_mul_ps(acc[r][NV - 1], sc));
   }
 }
 
-// o[r, c0 + :16 NV] (+)= sum_{j in [j0, j1)} pr[r, j] v[j, c0 + :16 NV] for R queries.
+// o[r * ldo + c0 + :16 NV] (+)= sum_{j in [j0, j1)} w[r * rs + j * cs] b[j][c0 + :16 NV] for R rows.
 template <int R, int NV>
-void ValueTile(const Problem& p, const float* pr, int64_t ld, const int32_t* krows, float* o, int64_t j0, int64_t j1,
-               int64_t c0, __mmask16 last, bool first) {
+void WeightTile(const float* w, int64_t rs, int64_t cs, Rows b, float* o, int64_t ldo, int64_t j0, int64_t j1,
+                int64_t c0, __mmask16 last, bool first) {
   __m512 acc[R][NV];
-  for (int r = 0; r < R; ++r)
-    for (int v = 0; v < NV; ++v)
+  EMATCH_UNROLL for (int r = 0; r < R; ++r)
+    EMATCH_UNROLL for (int v = 0; v < NV; ++v)
       acc[r][v] = first ? _mm512_setzero_ps()
-                        : (v < NV - 1 ? _mm512_loadu_ps(o + r * p.c + c0 + 16 * v)
-                                      : _mm512_maskz_loadu_ps(last, o + r * p.c + c0 + 16 * v));
+                        : (v < NV - 1 ? _mm512_loadu_ps(o + r * ldo + c0 + 16 * v)
+                                      : _mm512_maskz_loadu_ps(last, o + r * ldo + c0 + 16 * v));
   for (int64_t j = j0; j < j1; ++j) {
-    const float* vr = p.v + static_cast<int64_t>(krows[j]) * p.c + c0;
-    __m512 vv[NV];
-    for (int v = 0; v < NV - 1; ++v) vv[v] = _mm512_loadu_ps(vr + 16 * v);
-    vv[NV - 1] = _mm512_maskz_loadu_ps(last, vr + 16 * (NV - 1));
-    for (int r = 0; r < R; ++r) {
-      const __m512 b = _mm512_set1_ps(pr[r * ld + j]);
-      for (int v = 0; v < NV; ++v) acc[r][v] = _mm512_fmadd_ps(b, vv[v], acc[r][v]);
+    const float* br = b[j] + c0;
+    __m512 bv[NV];
+    EMATCH_UNROLL for (int v = 0; v < NV - 1; ++v) bv[v] = _mm512_loadu_ps(br + 16 * v);
+    bv[NV - 1] = _mm512_maskz_loadu_ps(last, br + 16 * (NV - 1));
+    const float* wj = w + j * cs;
+    EMATCH_UNROLL for (int r = 0; r < R; ++r) {
+      const __m512 x = _mm512_set1_ps(wj[r * rs]);
+      EMATCH_UNROLL for (int v = 0; v < NV; ++v) acc[r][v] = _mm512_fmadd_ps(x, bv[v], acc[r][v]);
     }
   }
-  for (int r = 0; r < R; ++r) {
-    float* row = o + r * p.c + c0;
-    for (int v = 0; v < NV - 1; ++v) _mm512_storeu_ps(row + 16 * v, acc[r][v]);
+  EMATCH_UNROLL for (int r = 0; r < R; ++r) {
+    float* row = o + r * ldo + c0;
+    EMATCH_UNROLL for (int v = 0; v < NV - 1; ++v) _mm512_storeu_ps(row + 16 * v, acc[r][v]);
     _mm512_mask_storeu_ps(row + 16 * (NV - 1), last, acc[r][NV - 1]);
   }
 }
 
 // Dispatch on the run-time rows (1..kTileRows) and vectors (1..kTileVecs) of a tile.
 template <int R>
-void ScoreTileAny(const Problem& p, const int32_t* qrows, const float* ktg, float* s, int64_t ld, int64_t i0,
-                  int64_t j0, int64_t rows, int64_t width) {
+void ScoreTileAny(Rows a, const float* panels, float scale, float* s, int64_t ld, int64_t i0, int64_t j0,
+                  int64_t rows, int64_t width) {
   if constexpr (R > 1) {
-    if (rows < R) return ScoreTileAny<R - 1>(p, qrows, ktg, s, ld, i0, j0, rows, width);
+    if (rows < R) return ScoreTileAny<R - 1>(a, panels, scale, s, ld, i0, j0, rows, width);
   }
   const __mmask16 last = Mask(width - 16 * ((width + 15) / 16 - 1));
   switch ((width + 15) / 16) {
-    case 1: return ScoreTile<R, 1>(p, qrows, ktg, s, ld, i0, j0, last);
-    case 2: return ScoreTile<R, 2>(p, qrows, ktg, s, ld, i0, j0, last);
-    case 3: return ScoreTile<R, 3>(p, qrows, ktg, s, ld, i0, j0, last);
-    default: return ScoreTile<R, 4>(p, qrows, ktg, s, ld, i0, j0, last);
+    case 1: return ScoreTile<R, 1>(a, panels, scale, s, ld, i0, j0, last);
+    case 2: return ScoreTile<R, 2>(a, panels, scale, s, ld, i0, j0, last);
+    case 3: return ScoreTile<R, 3>(a, panels, scale, s, ld, i0, j0, last);
+    default: return ScoreTile<R, 4>(a, panels, scale, s, ld, i0, j0, last);
   }
 }
 
 template <int R>
-void ValueTileAny(const Problem& p, const float* pr, int64_t ld, const int32_t* krows, float* o, int64_t j0,
-                  int64_t j1, int64_t c0, int64_t rows, int64_t width, bool first) {
+void WeightTileAny(const float* w, int64_t rs, int64_t cs, Rows b, float* o, int64_t ldo, int64_t j0, int64_t j1,
+                   int64_t c0, int64_t rows, int64_t width, bool first) {
   if constexpr (R > 1) {
-    if (rows < R) return ValueTileAny<R - 1>(p, pr, ld, krows, o, j0, j1, c0, rows, width, first);
+    if (rows < R) return WeightTileAny<R - 1>(w, rs, cs, b, o, ldo, j0, j1, c0, rows, width, first);
   }
   const __mmask16 last = Mask(width - 16 * ((width + 15) / 16 - 1));
   switch ((width + 15) / 16) {
-    case 1: return ValueTile<R, 1>(p, pr, ld, krows, o, j0, j1, c0, last, first);
-    case 2: return ValueTile<R, 2>(p, pr, ld, krows, o, j0, j1, c0, last, first);
-    case 3: return ValueTile<R, 3>(p, pr, ld, krows, o, j0, j1, c0, last, first);
-    default: return ValueTile<R, 4>(p, pr, ld, krows, o, j0, j1, c0, last, first);
+    case 1: return WeightTile<R, 1>(w, rs, cs, b, o, ldo, j0, j1, c0, last, first);
+    case 2: return WeightTile<R, 2>(w, rs, cs, b, o, ldo, j0, j1, c0, last, first);
+    case 3: return WeightTile<R, 3>(w, rs, cs, b, o, ldo, j0, j1, c0, last, first);
+    default: return WeightTile<R, 4>(w, rs, cs, b, o, ldo, j0, j1, c0, last, first);
   }
 }
 
-// Group g's keys (rows ki[g, :] of k) -> panels of 64 keys, (ceil(M / 64), C, 64), zero-padded.
-void PackKeys(const Problem& p, const float* k, int64_t g, float* dst) {
-  constexpr int64_t pw = 16 * kTileVecs;
-  const int32_t* rows = p.ki + g * p.m;
-  for (int64_t j0 = 0; j0 < p.m; j0 += pw, dst += p.c * pw) {
-    const int64_t n = std::min(pw, p.m - j0);
-    if (n < pw) std::fill(dst, dst + p.c * pw, 0.0f);
+// s[r * m + j] = scale * a[i0 + r] . panels[:, j] for r < rows, j < m: key blocks of kKeys, each
+// reused across the rows' tiles.
+void Scores(Rows a, int64_t i0, int64_t rows, const float* panels, int64_t m, float scale, float* s) {
+  for (int64_t jb = 0; jb < m; jb += kKeys) {
+    const int64_t je = std::min(m, jb + kKeys);
+    for (int64_t r0 = 0; r0 < rows; r0 += kTileRows)
+      for (int64_t j0 = jb; j0 < je; j0 += kPanel)
+        ScoreTileAny<kTileRows>(a, panels, scale, s + r0 * m, m, i0 + r0, j0, std::min<int64_t>(kTileRows, rows - r0),
+                                std::min(kPanel, je - j0));
+  }
+}
+
+// o[r * c + :] (+)= sum_{j < n} w[r * rs + j * cs] b[j] for r < rows (b's rows of c floats): blocks of
+// kKeys inner rows, each reused across the rows' tiles. `accumulate`: add to o, else overwrite.
+void Weighted(const float* w, int64_t rs, int64_t cs, int64_t rows, int64_t n, Rows b, float* o, bool accumulate) {
+  const int64_t c = b.c;
+  for (int64_t jb = 0; jb < n; jb += kKeys) {
+    const int64_t je = std::min(n, jb + kKeys);
+    for (int64_t r0 = 0; r0 < rows; r0 += kTileRows)
+      for (int64_t c0 = 0; c0 < c; c0 += kPanel)
+        WeightTileAny<kTileRows>(w + r0 * rs, rs, cs, b, o + r0 * c, c, jb, je, c0,
+                                 std::min<int64_t>(kTileRows, rows - r0), std::min(kPanel, c - c0),
+                                 jb == 0 && !accumulate);
+  }
+}
+
+// Rows x[0 .. m) -> panels of 64 rows, (ceil(m / 64), C, 64), zero-padded.
+void Pack(Rows x, int64_t m, float* dst) {
+  for (int64_t j0 = 0; j0 < m; j0 += kPanel, dst += x.c * kPanel) {
+    const int64_t n = std::min(kPanel, m - j0);
+    if (n < kPanel) std::fill(dst, dst + x.c * kPanel, 0.0f);
     for (int64_t j = 0; j < n; ++j) {
-      const float* src = k + static_cast<int64_t>(rows[j0 + j]) * p.c;
-      for (int64_t c = 0; c < p.c; ++c) dst[c * pw + j] = src[c];
+      const float* src = x[j0 + j];
+      for (int64_t c = 0; c < x.c; ++c) dst[c * kPanel + j] = src[c];
     }
   }
 }
 
-// This thread's scratch buffer `slot` (0, 1 or 2) of at least n floats, kept for the thread's next calls: no
+// This thread's scratch buffer `slot` (0 to 6) of at least n floats, kept for the thread's next calls: no
 // allocation (nor, where glibc would mmap it, page faults) per task.
 float* Scratch(int slot, int64_t n) {
-  thread_local std::vector<float> buffers[3];
+  thread_local std::vector<float> buffers[7];
   std::vector<float>& b = buffers[slot];
   if (static_cast<int64_t>(b.size()) < n) b.resize(n);
   return b.data();
 }
 
-// Queries [i0, i1) of group g (at most kRows), with its packed keys ktg; s is a (kRows, M) scratch block.
-void Block(const Problem& p, const float* ktg, int64_t g, int64_t i0, int64_t i1, float* s) {
-  const int64_t rows = i1 - i0, ld = p.m;
-  const int32_t* qrows = p.qi + g * p.l;
-  const int32_t* krows = p.ki + g * p.m;
-  constexpr int64_t tile_w = 16 * kTileVecs;
-  for (int64_t jb = 0; jb < p.m; jb += kKeys) {
-    const int64_t je = std::min(p.m, jb + kKeys);
-    for (int64_t r0 = 0; r0 < rows; r0 += kTileRows)
-      for (int64_t j0 = jb; j0 < je; j0 += tile_w)
-        ScoreTileAny<kTileRows>(p, qrows, ktg, s + r0 * ld, ld, i0 + r0, j0, std::min<int64_t>(kTileRows, rows - r0),
-                                std::min(tile_w, je - j0));
+struct Problem {
+  int64_t g, l, m, c, w;
+  float scale;
+  bool masked;
+  const float *q, *k, *v;
+  const int32_t *qi, *ki;
+  const float* mask;
+  Rows Q(const float* x, int64_t g_) const { return Rows{x, qi + g_ * l, c}; }  // group g_'s query rows of x
+  Rows K(const float* x, int64_t g_) const { return Rows{x, ki + g_ * m, c}; }  // its key rows of x
+  int64_t PackedFloats() const { return Panels(m) * c * kPanel; }
+  // row (M scores of query i of group g_) += its mask row
+  void AddMask(int64_t g_, int64_t i, float* row) const {
+    const float* mr = mask + ((g_ % w) * l + i) * m;
+    for (int64_t j = 0; j < m; j += 16) {
+      const __mmask16 k = Mask(m - j);
+      _mm512_mask_storeu_ps(row + j, k, _mm512_add_ps(_mm512_maskz_loadu_ps(k, row + j), _mm512_maskz_loadu_ps(k, mr + j)));
+    }
   }
+};
+
+inline bool Same(ffi::Span<const int64_t> a, ffi::Span<const int64_t> b) {
+  return a.size() == b.size() && std::equal(a.begin(), a.end(), b.begin());
+}
+
+// dst[:c] = src[:c] * f
+inline void ScaledCopy(const float* src, float f, int64_t c, float* dst) {
+  const __m512 fv = _mm512_set1_ps(f);
+  for (int64_t j = 0; j < c; j += 16) {
+    const __mmask16 k = Mask(c - j);
+    _mm512_mask_storeu_ps(dst + j, k, _mm512_mul_ps(_mm512_maskz_loadu_ps(k, src + j), fv));
+  }
+}
+
+// Forward, queries [i0, i1) of group g (at most kRows), with its packed keys kt; s: a (kRows, M) scratch
+// block. Writes the queries' rows of out and lse (log-sum-exp of each row's masked, scaled scores).
+void Block(const Problem& p, const float* kt, int64_t g, int64_t i0, int64_t i1, float* s, float* out, float* lse) {
+  const int64_t rows = i1 - i0, m = p.m;
+  const Rows qr = p.Q(p.q, g);
+  Scores(qr, i0, rows, kt, m, p.scale, s);
   float inv[kRows];
   for (int64_t r = 0; r < rows; ++r) {
-    float* row = s + r * ld;
-    if (p.masked) {
-      const float* mr = p.mask + ((g % p.w) * p.l + i0 + r) * p.m;
-      for (int64_t j = 0; j < p.m; j += 16) {
-        const __mmask16 k = Mask(p.m - j);
-        _mm512_mask_storeu_ps(row + j, k, _mm512_add_ps(_mm512_maskz_loadu_ps(k, row + j), _mm512_maskz_loadu_ps(k, mr + j)));
-      }
-    }
+    float* row = s + r * m;
+    if (p.masked) p.AddMask(g, i0 + r, row);
     __m512 mx = _mm512_set1_ps(-INFINITY);
-    for (int64_t j = 0; j < p.m; j += 16) {
-      const __mmask16 k = Mask(p.m - j);
+    for (int64_t j = 0; j < m; j += 16) {
+      const __mmask16 k = Mask(m - j);
       mx = _mm512_mask_max_ps(mx, k, mx, _mm512_maskz_loadu_ps(k, row + j));
     }
-    const __m512 m = _mm512_set1_ps(_mm512_reduce_max_ps(mx));
+    const float top = _mm512_reduce_max_ps(mx);
+    const __m512 mv = _mm512_set1_ps(top);
     __m512 sum = _mm512_setzero_ps();
-    for (int64_t j = 0; j < p.m; j += 16) {
-      const __mmask16 k = Mask(p.m - j);
-      const __m512 e = ExpNonPositive(_mm512_sub_ps(_mm512_maskz_loadu_ps(k, row + j), m));
+    for (int64_t j = 0; j < m; j += 16) {
+      const __mmask16 k = Mask(m - j);
+      const __m512 e = ExpNonPositive(_mm512_sub_ps(_mm512_maskz_loadu_ps(k, row + j), mv));
       _mm512_mask_storeu_ps(row + j, k, e);
       sum = _mm512_mask_add_ps(sum, k, sum, e);
     }
-    inv[r] = 1.0f / _mm512_reduce_add_ps(sum);
+    const float total = _mm512_reduce_add_ps(sum);
+    inv[r] = 1.0f / total;
+    lse[qr.rows[i0 + r]] = top + std::log(total);
   }
   float* og = Scratch(2, kRows * p.c);  // the block's output rows, scattered to out at the end
-  for (int64_t jb = 0; jb < p.m; jb += kKeys) {
-    const int64_t je = std::min(p.m, jb + kKeys);
-    for (int64_t r0 = 0; r0 < rows; r0 += kTileRows)
-      for (int64_t c0 = 0; c0 < p.c; c0 += tile_w)
-        ValueTileAny<kTileRows>(p, s + r0 * ld, ld, krows, og + r0 * p.c, jb, je, c0,
-                                std::min<int64_t>(kTileRows, rows - r0), std::min(tile_w, p.c - c0), jb == 0);
+  Weighted(s, m, 1, rows, m, p.K(p.v, g), og, false);
+  for (int64_t r = 0; r < rows; ++r) ScaledCopy(og + r * p.c, inv[r], p.c, out + static_cast<int64_t>(qr.rows[i0 + r]) * p.c);
+}
+
+// Shapes and row tables of a call; `keys_once`: ki must also list every key row exactly once (the backward
+// pass writes each key's gradient from one group).
+ffi::Error Check(const Problem& p, ffi::Span<const int64_t> dq, ffi::Span<const int64_t> dk, ffi::Span<const int64_t> dv,
+                 ffi::Span<const int64_t> dqi, ffi::Span<const int64_t> dki, ffi::Span<const int64_t> dm, bool keys_once) {
+  if (dq.size() != 2 || dk.size() != 2 || dv.size() != 2 || dqi.size() != 2 || dki.size() != 2 || dm.size() != 3)
+    return ffi::Error::InvalidArgument("attention: q, k, v must be rank 2, qi, ki rank 2, mask rank 3");
+  const int64_t nq = dq[0], nk = dk[0];
+  if (dki[0] != p.g || dk[1] != p.c || dv[0] != nk || dv[1] != p.c || p.g * p.l != nq || p.m < 1 ||
+      (p.masked && (p.w < 1 || p.g % p.w != 0 || dm[1] != p.l || dm[2] != p.m)))
+    return ffi::Error::InvalidArgument(
+        "attention: shapes q, out (Nq, C), k, v (Nk, C), qi (G, L) with G L = Nq, ki (G, M), mask (W, L, M) do "
+        "not agree");
+  std::vector<bool> seen(std::max(nq, nk), false);
+  for (int64_t t = 0; t < nq; ++t) {  // every output row written exactly once
+    const int32_t r = p.qi[t];
+    if (r < 0 || r >= nq || seen[r]) return ffi::Error::InvalidArgument("attention: qi must list every query row exactly once");
+    seen[r] = true;
   }
-  for (int64_t r = 0; r < rows; ++r) {
-    const __m512 f = _mm512_set1_ps(inv[r]);
-    const float* row = og + r * p.c;
-    float* dst = p.out + static_cast<int64_t>(qrows[i0 + r]) * p.c;
-    for (int64_t c = 0; c < p.c; c += 16) {
-      const __mmask16 k = Mask(p.c - c);
-      _mm512_mask_storeu_ps(dst + c, k, _mm512_mul_ps(_mm512_maskz_loadu_ps(k, row + c), f));
+  if (keys_once) {
+    if (p.g * p.m != nk) return ffi::Error::InvalidArgument("attention backward: ki must list every key row exactly once");
+    std::fill(seen.begin(), seen.end(), false);
+  }
+  for (int64_t t = 0; t < p.g * p.m; ++t) {
+    const int32_t r = p.ki[t];
+    if (r < 0 || r >= nk) return ffi::Error::InvalidArgument("attention: a key row is outside k");
+    if (keys_once) {
+      if (seen[r]) return ffi::Error::InvalidArgument("attention backward: ki must list every key row exactly once");
+      seen[r] = true;
     }
   }
+  return ffi::Error::Success();
 }
 
 ffi::Error Attention(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> q, ffi::Buffer<ffi::F32> k, ffi::Buffer<ffi::F32> v,
                      ffi::Buffer<ffi::S32> qi, ffi::Buffer<ffi::S32> ki, ffi::Buffer<ffi::F32> mask,
-                     ffi::ResultBuffer<ffi::F32> out, float scale, bool masked, int64_t threads) {
-  const auto dq = q.dimensions(), dk = k.dimensions(), dv = v.dimensions(), dqi = qi.dimensions(),
-             dki = ki.dimensions(), dm = mask.dimensions(), dout = out->dimensions();
-  if (dq.size() != 2 || dk.size() != 2 || dv.size() != 2 || dqi.size() != 2 || dki.size() != 2 || dm.size() != 3 ||
-      dout.size() != 2)
-    return ffi::Error::InvalidArgument("attention: q, k, v, out must be rank 2, qi, ki rank 2, mask rank 3");
-  Problem p{dqi[0], dqi[1], dki[1], dq[1], dm[0], scale, masked, q.typed_data(), v.typed_data(),
-            qi.typed_data(), ki.typed_data(), mask.typed_data(), out->typed_data()};
-  const int64_t nq = dq[0], nk = dk[0];
-  if (dki[0] != p.g || dk[1] != p.c || dv[0] != nk || dv[1] != p.c || dout[0] != nq || dout[1] != p.c ||
-      p.g * p.l != nq || p.m < 1 || (masked && (p.w < 1 || p.g % p.w != 0 || dm[1] != p.l || dm[2] != p.m)))
-    return ffi::Error::InvalidArgument(
-        "attention: shapes q, out (Nq, C), k, v (Nk, C), qi (G, L) with G L = Nq, ki (G, M), mask (W, L, M) do "
-        "not agree");
-  for (int64_t t = 0; t < p.g * p.m; ++t)
-    if (p.ki[t] < 0 || p.ki[t] >= nk) return ffi::Error::InvalidArgument("attention: a key row is outside k");
-  {
-    std::vector<bool> seen(nq, false);  // every output row written exactly once
-    for (int64_t t = 0; t < nq; ++t) {
-      const int32_t r = p.qi[t];
-      if (r < 0 || r >= nq || seen[r])
-        return ffi::Error::InvalidArgument("attention: qi must list every query row exactly once");
-      seen[r] = true;
-    }
-  }
+                     ffi::ResultBuffer<ffi::F32> out, ffi::ResultBuffer<ffi::F32> lse, float scale, bool masked,
+                     int64_t threads) {
+  const auto dq = q.dimensions(), dqi = qi.dimensions(), dki = ki.dimensions(), dm = mask.dimensions();
+  if (dqi.size() != 2 || dki.size() != 2 || dm.size() != 3 || dq.size() != 2)
+    return ffi::Error::InvalidArgument("attention: q, k, v must be rank 2, qi, ki rank 2, mask rank 3");
+  const Problem p{dqi[0], dqi[1], dki[1], dq[1], dm[0], scale, masked, q.typed_data(), k.typed_data(), v.typed_data(),
+                  qi.typed_data(), ki.typed_data(), mask.typed_data()};
+  if (ffi::Error e = Check(p, dq, k.dimensions(), v.dimensions(), dqi, dki, dm, false); e.failure()) return e;
+  if (!Same(out->dimensions(), dq) || lse->element_count() != dq[0])
+    return ffi::Error::InvalidArgument("attention: out must be (Nq, C) and lse (Nq,)");
   if (p.g == 0 || p.l == 0 || p.c == 0) return ffi::Error::Success();
-  const float* kp = k.typed_data();
-  const int64_t packed = Panels(p.m) * p.c * 16 * kTileVecs;  // floats of one group's packed keys
+  float *o = out->typed_data(), *ls = lse->typed_data();
+  const int64_t packed = p.PackedFloats();
   if (p.l * p.m <= kGroupScores) {
     // Small groups (windows): one task per group, its packed keys and scores in the task's own buffers.
     ParallelFor(pool, p.g, threads, [&](int64_t g) {
       float* kt = Scratch(0, packed);
       float* s = Scratch(1, kRows * p.m);
-      PackKeys(p, kp, g, kt);
-      for (int64_t i0 = 0; i0 < p.l; i0 += kRows) Block(p, kt, g, i0, std::min(p.l, i0 + kRows), s);
+      Pack(p.K(p.k, g), p.m, kt);
+      for (int64_t i0 = 0; i0 < p.l; i0 += kRows) Block(p, kt, g, i0, std::min(p.l, i0 + kRows), s, o, ls);
     });
     return ffi::Error::Success();
   }
   // Large groups (global attention): every group's keys packed once, then tasks of kRows queries.
   std::unique_ptr<float[]> kt(new float[p.g * packed]);
-  ParallelFor(pool, p.g, threads, [&](int64_t g) { PackKeys(p, kp, g, kt.get() + g * packed); });
+  ParallelFor(pool, p.g, threads, [&](int64_t g) { Pack(p.K(p.k, g), p.m, kt.get() + g * packed); });
   const int64_t blocks = (p.l + kRows - 1) / kRows;
   ParallelFor(pool, p.g * blocks, threads, [&](int64_t t) {
     const int64_t g = t / blocks, i0 = (t % blocks) * kRows;
-    Block(p, kt.get() + g * packed, g, i0, std::min(p.l, i0 + kRows), Scratch(1, kRows * p.m));
+    Block(p, kt.get() + g * packed, g, i0, std::min(p.l, i0 + kRows), Scratch(1, kRows * p.m), o, ls);
   });
+  return ffi::Error::Success();
+}
+
+// The backward pass's buffers beyond Problem.
+struct Grads {
+  const float *o, *lse, *dout;
+  float *dq, *dk, *dv;
+};
+
+// Backward, queries [i0, i1) of group g with its packed keys kt and values vt: recomputes P = exp(S - lse),
+// dS = scale P (dO v^T - rowsum(dO o)); writes dq = dS k of these queries and adds P^T dO, dS^T q to the
+// group's (M, C) accumulators dv_acc, dk_acc. s, t: (kRows, M) scratch; og: (kRows, C).
+void BwdBlock(const Problem& p, const Grads& gr, const float* kt, const float* vt, int64_t g, int64_t i0, int64_t i1,
+              float* s, float* t, float* og, float* dk_acc, float* dv_acc) {
+  const int64_t rows = i1 - i0, m = p.m, c = p.c;
+  const Rows qr = p.Q(p.q, g), dor = p.Q(gr.dout, g), orow = p.Q(gr.o, g);
+  Scores(qr, i0, rows, kt, m, p.scale, s);
+  Scores(dor, i0, rows, vt, m, 1.0f, t);
+  const __m512 sc = _mm512_set1_ps(p.scale);
+  for (int64_t r = 0; r < rows; ++r) {
+    float* pr = s + r * m;
+    float* dp = t + r * m;
+    if (p.masked) p.AddMask(g, i0 + r, pr);
+    const __m512 top = _mm512_set1_ps(gr.lse[qr.rows[i0 + r]]);
+    __m512 dot = _mm512_setzero_ps();
+    for (int64_t j = 0; j < c; j += 16) {
+      const __mmask16 k = Mask(c - j);
+      dot = _mm512_fmadd_ps(_mm512_maskz_loadu_ps(k, dor[i0 + r] + j), _mm512_maskz_loadu_ps(k, orow[i0 + r] + j), dot);
+    }
+    const __m512 d = _mm512_set1_ps(_mm512_reduce_add_ps(dot));
+    for (int64_t j = 0; j < m; j += 16) {
+      const __mmask16 k = Mask(m - j);
+      const __m512 e = ExpNonPositive(_mm512_sub_ps(_mm512_maskz_loadu_ps(k, pr + j), top));
+      _mm512_mask_storeu_ps(pr + j, k, e);
+      _mm512_mask_storeu_ps(dp + j, k, _mm512_mul_ps(_mm512_mul_ps(e, sc), _mm512_sub_ps(_mm512_maskz_loadu_ps(k, dp + j), d)));
+    }
+  }
+  Weighted(t, m, 1, rows, m, p.K(p.k, g), og, false);
+  for (int64_t r = 0; r < rows; ++r) std::copy(og + r * c, og + (r + 1) * c, gr.dq + static_cast<int64_t>(qr.rows[i0 + r]) * c);
+  Weighted(s, 1, m, m, rows, dor.From(i0), dv_acc, true);
+  Weighted(t, 1, m, m, rows, qr.From(i0), dk_acc, true);
+}
+
+ffi::Error AttentionBwd(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> q, ffi::Buffer<ffi::F32> k, ffi::Buffer<ffi::F32> v,
+                        ffi::Buffer<ffi::S32> qi, ffi::Buffer<ffi::S32> ki, ffi::Buffer<ffi::F32> mask,
+                        ffi::Buffer<ffi::F32> out, ffi::Buffer<ffi::F32> lse, ffi::Buffer<ffi::F32> dout,
+                        ffi::ResultBuffer<ffi::F32> dq, ffi::ResultBuffer<ffi::F32> dk, ffi::ResultBuffer<ffi::F32> dv,
+                        float scale, bool masked, int64_t threads) {
+  const auto dqs = q.dimensions(), dqi = qi.dimensions(), dki = ki.dimensions(), dm = mask.dimensions();
+  if (dqi.size() != 2 || dki.size() != 2 || dm.size() != 3 || dqs.size() != 2)
+    return ffi::Error::InvalidArgument("attention backward: q, k, v must be rank 2, qi, ki rank 2, mask rank 3");
+  const Problem p{dqi[0], dqi[1], dki[1], dqs[1], dm[0], scale, masked, q.typed_data(), k.typed_data(), v.typed_data(),
+                  qi.typed_data(), ki.typed_data(), mask.typed_data()};
+  if (ffi::Error e = Check(p, dqs, k.dimensions(), v.dimensions(), dqi, dki, dm, true); e.failure()) return e;
+  if (!Same(out.dimensions(), dqs) || !Same(dout.dimensions(), dqs) || lse.element_count() != dqs[0] ||
+      !Same(dq->dimensions(), dqs) || !Same(dk->dimensions(), k.dimensions()) || !Same(dv->dimensions(), v.dimensions()))
+    return ffi::Error::InvalidArgument("attention backward: out, dout, dq must be (Nq, C), lse (Nq,), dk, dv (Nk, C)");
+  if (p.g == 0 || p.l == 0 || p.c == 0) {
+    std::fill(dk->typed_data(), dk->typed_data() + dk->element_count(), 0.0f);
+    std::fill(dv->typed_data(), dv->typed_data() + dv->element_count(), 0.0f);
+    return ffi::Error::Success();
+  }
+  const Grads gr{out.typed_data(), lse.typed_data(), dout.typed_data(), dq->typed_data(), dk->typed_data(), dv->typed_data()};
+  const int64_t packed = p.PackedFloats(), mc = p.m * p.c, blocks = (p.l + kRows - 1) / kRows;
+  const bool small = p.l * p.m <= kGroupScores;
+  // A small group is one task. A larger group's query blocks go to kParts fixed parts (whatever the thread
+  // count), each with its own dk, dv accumulators, added in part order at the end: the same bits every time.
+  const int64_t parts = small ? 1 : std::min(kParts, blocks);
+  std::unique_ptr<float[]> kvt, acc;
+  if (!small) {
+    kvt.reset(new float[2 * p.g * packed]);
+    ParallelFor(pool, 2 * p.g, threads, [&](int64_t t) {
+      const int64_t g = t / 2;
+      Pack(p.K(t % 2 ? p.v : p.k, g), p.m, kvt.get() + t * packed);
+    });
+    acc.reset(new float[p.g * parts * 2 * mc]);
+  }
+  ParallelFor(pool, p.g * parts, threads, [&](int64_t t) {
+    const int64_t g = t / parts, part = t % parts;
+    const float *kt, *vt;
+    if (small) {
+      float* ktw = Scratch(0, packed);
+      float* vtw = Scratch(1, packed);
+      Pack(p.K(p.k, g), p.m, ktw);
+      Pack(p.K(p.v, g), p.m, vtw);
+      kt = ktw;
+      vt = vtw;
+    } else {
+      kt = kvt.get() + 2 * g * packed;
+      vt = kt + packed;
+    }
+    float* dk_acc = small ? Scratch(5, mc) : acc.get() + t * 2 * mc;
+    float* dv_acc = small ? Scratch(6, mc) : dk_acc + mc;
+    std::fill(dk_acc, dk_acc + mc, 0.0f);
+    std::fill(dv_acc, dv_acc + mc, 0.0f);
+    float* s = Scratch(2, kRows * p.m);
+    float* tt = Scratch(3, kRows * p.m);
+    float* og = Scratch(4, kRows * p.c);
+    for (int64_t b = part * blocks / parts; b < (part + 1) * blocks / parts; ++b)
+      BwdBlock(p, gr, kt, vt, g, b * kRows, std::min(p.l, (b + 1) * kRows), s, tt, og, dk_acc, dv_acc);
+    if (small) {
+      const Rows kr = p.K(gr.dk, g), vr = p.K(gr.dv, g);
+      for (int64_t j = 0; j < p.m; ++j) {
+        std::copy(dk_acc + j * p.c, dk_acc + (j + 1) * p.c, const_cast<float*>(kr[j]));
+        std::copy(dv_acc + j * p.c, dv_acc + (j + 1) * p.c, const_cast<float*>(vr[j]));
+      }
+    }
+  });
+  if (!small) {
+    const int64_t chunks = (p.m + kPanel - 1) / kPanel;
+    ParallelFor(pool, p.g * chunks, threads, [&](int64_t t) {
+      const int64_t g = t / chunks, j0 = (t % chunks) * kPanel, j1 = std::min(p.m, j0 + kPanel);
+      for (int which = 0; which < 2; ++which) {
+        const Rows dst = p.K(which ? gr.dv : gr.dk, g);
+        for (int64_t j = j0; j < j1; ++j) {
+          float* row = const_cast<float*>(dst[j]);
+          const float* src = acc.get() + (g * parts * 2 + which) * mc + j * p.c;
+          std::copy(src, src + p.c, row);
+          for (int64_t part = 1; part < parts; ++part) {
+            src += 2 * mc;
+            for (int64_t x = 0; x < p.c; x += 16) {
+              const __mmask16 k = Mask(p.c - x);
+              _mm512_mask_storeu_ps(row + x, k, _mm512_add_ps(_mm512_maskz_loadu_ps(k, row + x), _mm512_maskz_loadu_ps(k, src + x)));
+            }
+          }
+        }
+      }
+    });
+  }
   return ffi::Error::Success();
 }
 
@@ -299,6 +498,26 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(EmatchAttentionF32, Attention,
                                   .Arg<ffi::Buffer<ffi::S32>>()
                                   .Arg<ffi::Buffer<ffi::S32>>()
                                   .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>()
+                                  .Attr<float>("scale")
+                                  .Attr<bool>("masked")
+                                  .Attr<int64_t>("threads"));
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(EmatchAttentionBwdF32, AttentionBwd,
+                              ffi::Ffi::Bind()
+                                  .Ctx<ffi::ThreadPool>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::S32>>()
+                                  .Arg<ffi::Buffer<ffi::S32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>()
                                   .Ret<ffi::Buffer<ffi::F32>>()
                                   .Attr<float>("scale")
                                   .Attr<bool>("masked")
