@@ -112,8 +112,9 @@ def test_layers_route_float32_weight_gradients_to_the_kernel():
 
 def test_layers_route_1x1_convolutions_and_dense_layers_to_the_kernel():
     """1x1 convolutions (stride 1 and 2) and ``layers.dot_general`` on NHWC features (what the attention's
-    ``nnx.Linear`` layers call) take the kernel's weight gradient: XLA's forward and input gradient bits,
-    its weight gradient to float tolerance; other operands (not NHWC, float64) go to lax unchanged."""
+    ``nnx.Linear`` layers call) take the kernel's weight gradient: XLA's forward bits (and, for the
+    convolutions, input gradient bits; the dense layer's comes from the dense kernel), the weight gradient
+    to float tolerance; other operands (not NHWC, float64) go to lax unchanged."""
     need_native_kernels()
     rng = np.random.default_rng(2)
     x = jnp.asarray(rng.normal(size=(2, 7, 10, 24)), jnp.float32)
@@ -125,13 +126,17 @@ def test_layers_route_1x1_convolutions_and_dense_layers_to_the_kernel():
     dims = (((3,), (0,)), ((), ()))
     cases.append((lambda x, w: layers.dot_general(x, w, dims), lambda x, w: jax.lax.dot_general(x, w, dims),
                   w1[0, 0]))
-    for ours, ref, w in cases:
+    for i, (ours, ref, w) in enumerate(cases):
         out, vjp = jax.vjp(ours, x, w)
         dy = jnp.asarray(rng.normal(size=out.shape), jnp.float32)
         (gx, gw), (rout, rvjp) = vjp(dy), jax.vjp(ref, x, w)
         rx, rw = rvjp(dy)
         np.testing.assert_array_equal(out, rout)
-        np.testing.assert_array_equal(gx, rx)
+        if i < 2:
+            np.testing.assert_array_equal(gx, rx)
+        else:  # the dense layer's input gradient is native.dense.cc's (dy @ w.T): float tolerance
+            np.testing.assert_allclose(gx, rx, atol=1e-5, rtol=1e-5)
+            assert layers.DENSE_TARGET in _custom_calls(lambda x, w: jax.grad(lambda x_: jnp.sum(ours(x_, w) ** 2))(x), x, w)
         np.testing.assert_allclose(gw, rw, atol=1e-4, rtol=1e-5)
         assert cw.TARGET in _custom_calls(lambda x, w: jax.grad(lambda w_: jnp.sum(ours(x, w_) ** 2))(w), x, w)
     # a (B, L, C) operand is not NHWC, float64 is not the kernel's: lax's own program

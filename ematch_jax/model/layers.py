@@ -224,6 +224,32 @@ def conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=None, r
                                         **kwargs)
 
 
+#: Whether the input gradient ``dy @ w.T`` of the float32 NHWC dense layers of :func:`dot_general` is
+#: the native kernel (``ematch_jax/native/dense.cc``) rather than XLA's dot (their weight gradient is the
+#: native 1x1 kernel either way; their forward product stays XLA's, which fuses it with its neighbours).
+NATIVE_DENSE_GRAD = True
+DENSE_TARGET = "ematch_jax_dense_f32"
+
+
+def dense_native(x: jax.Array, w: jax.Array, *, transpose: bool = False) -> jax.Array:
+    """``x (N, Ci) @ w (Ci, Co)`` -> ``(N, Co)`` float32 with the native kernel; with ``transpose``,
+    ``x @ w.T`` for ``w (Co, Ci)`` (an input gradient, without transposing ``w`` in XLA). CPU only;
+    needs :func:`ematch_jax.native.available`.
+
+    Why: the input gradients of the attention's projections and FFN in training. With it the paper
+    model's flow train step at 288x384 went 8.10 -> 7.65 s and 7.57 -> 7.08 s (medians of 8 and 6
+    interleaved rounds, in two sessions of one hour), although alone, on a fast hour, it is only
+    0.74-1.7x XLA's dot (``python experiments/bench_dense.py``: 1.63 vs 2.21 ms for 13824 x 128 -> 128,
+    0.82 vs 0.48 ms for 3456 x 128 -> 128); inside the step XLA's dots for ``dy @ w.T`` run slower than
+    alone. Running the forward products through it too gained nothing more (5.79 vs 5.85 s) and nothing
+    for inference (7.19 vs 7.28 s), where XLA fuses the dots with their neighbours.
+    """
+    co = w.shape[0] if transpose else w.shape[1]
+    call = jax.ffi.ffi_call(DENSE_TARGET, jax.ShapeDtypeStruct((x.shape[0], co), jnp.float32),
+                            vmap_method="sequential")
+    return call(x, w, transpose=bool(transpose), threads=np.int64(conv_weight_grad_cpu.THREADS))
+
+
 @functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
 def _dense_native_grad(x, w, precision):
     return _dense(x, w, precision)
@@ -239,8 +265,12 @@ def _dense_native_fwd(x, w, precision):
 
 def _dense_native_bwd(precision, res, g):
     x, w = res
-    dx = jax.vjp(lambda x_: _dense(x_, w, precision), x)[1](g)[0]
-    dw = conv_weight_grad_cpu.conv_weight_grad(x, g.astype(x.dtype), (1, 1), (1, 1), ((0, 0), (0, 0)))
+    g = g.astype(x.dtype)
+    if NATIVE_DENSE_GRAD:
+        dx = dense_native(g.reshape(-1, g.shape[-1]), w, transpose=True).reshape(x.shape)
+    else:
+        dx = jax.vjp(lambda x_: _dense(x_, w, precision), x)[1](g)[0]
+    dw = conv_weight_grad_cpu.conv_weight_grad(x, g, (1, 1), (1, 1), ((0, 0), (0, 0)))
     return dx, dw[0, 0].astype(w.dtype)
 
 
@@ -248,11 +278,12 @@ _dense_native_grad.defvjp(_dense_native_fwd, _dense_native_bwd)
 
 
 def dot_general(lhs, rhs, dimension_numbers, precision=None, preferred_element_type=None, **kwargs):
-    """``lax.dot_general`` (the signature ``nnx.Linear`` calls) whose weight gradient, for a float32
-    NHWC ``lhs (N, H, W, Ci)`` times ``rhs (Ci, Co)`` on CPU, is the native kernel of
+    """``lax.dot_general`` (the signature ``nnx.Linear`` calls) which, for a float32 NHWC
+    ``lhs (N, H, W, Ci)`` times ``rhs (Ci, Co)`` on CPU, runs its derivatives with the native kernels:
+    the input gradient with :func:`dense_native` (where :data:`NATIVE_DENSE_GRAD`), the weight gradient with
     :mod:`conv_weight_grad_cpu` as a 1x1 convolution. XLA:CPU otherwise transposes both operands
     for ``x^T dy`` (the attention's projections and FFN at 2x72x96: one 7 MB copy each) and runs
-    128 -> 128 at 83 GFLOP/s (native: 220-270). Same forward values; everything else goes to lax.
+    128 -> 128 at 83 GFLOP/s (native: 220-270). Everything else goes to lax.
     """
     dims = tuple(tuple(tuple(int(i) for i in axes) for axes in pair) for pair in dimension_numbers)
     if (lhs.ndim == 4 and rhs.ndim == 2 and dims == (((3,), (0,)), ((), ()))

@@ -10,9 +10,11 @@ source                     handler, registered as                           call
                            ``ematch_jax_local_correlation_f32`` (``_bwd``)
 ``attention.cc``           ``EmatchAttentionF32`` and its backward,         :mod:`ematch_jax.model.attention`
                            ``ematch_jax_attention_f32`` (``_bwd``)
+``dense.cc``               ``EmatchDenseF32``, ``ematch_jax_dense_f32``     :mod:`ematch_jax.model.layers` (input gradients)
 =========================  ===============================================  ==========================================
 
-``parallel.h``: the thread-pool loop the kernels share.
+``parallel.h``: the thread-pool loop the kernels share; ``tiles.h``: the register-tiled products of
+``attention.cc`` and ``dense.cc``.
 
 Build: ``c++ -O3 -std=c++17 -mavx512f -mfma -shared -fPIC`` with jaxlib's FFI headers, into
 ``$EMATCH_JAX_CACHE`` (default ``~/.cache/ematch_jax``; a folder under the temporary folder where
@@ -45,8 +47,8 @@ from pathlib import Path
 
 __all__ = ["available", "disabled", "library_path", "unavailable_reason", "SOURCES", "TARGETS"]
 
-SOURCES = tuple(Path(__file__).with_name(name) for name in ("conv_weight_grad.cc", "local_correlation.cc", "attention.cc"))
-HEADERS = tuple(Path(__file__).with_name(name) for name in ("parallel.h",))
+SOURCES = tuple(Path(__file__).with_name(name) for name in ("conv_weight_grad.cc", "local_correlation.cc", "attention.cc", "dense.cc"))
+HEADERS = tuple(Path(__file__).with_name(name) for name in ("parallel.h", "tiles.h"))
 #: FFI target name -> the library's handler symbol
 TARGETS = {
     "ematch_jax_conv_weight_grad_f32": "EmatchConvWeightGradF32",
@@ -54,6 +56,7 @@ TARGETS = {
     "ematch_jax_local_correlation_bwd_f32": "EmatchLocalCorrelationBwdF32",
     "ematch_jax_attention_f32": "EmatchAttentionF32",
     "ematch_jax_attention_bwd_f32": "EmatchAttentionBwdF32",
+    "ematch_jax_dense_f32": "EmatchDenseF32",
 }
 FLAGS = ("-O3", "-std=c++17", "-mavx512f", "-mfma", "-shared", "-fPIC")
 

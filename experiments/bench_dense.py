@@ -1,0 +1,66 @@
+"""The input gradients of the paper model's dense layers at its training shapes (288x384, batch 1: the
+attention's projections and FFN at 1/4 and 1/8 resolution, both views), ``dy @ w.T``: XLA's dot against
+the native kernel (``ematch_jax/native/dense.cc``, ``layers.dense_native(..., transpose=True)``); also
+the forward ``x @ w`` for reference. Prints JSON with milliseconds (median) and GFLOP/s.
+
+    python experiments/bench_dense.py              # the shapes below, 7 repeats
+    python experiments/bench_dense.py --quick      # two small shapes, 2 repeats (smoke test)
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import _bench  # noqa: E402  (this folder; keeps freed host memory, imports jax)
+
+# (rows, ci, co) of x @ w; the input gradient is dy (rows, co) @ w.T
+SHAPES = [(13824, 128, 128), (13824, 256, 1024), (13824, 1024, 128), (3456, 128, 128), (3456, 256, 1024),
+          (3456, 1024, 128)]
+QUICK = [(500, 32, 48), (100, 64, 16)]
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--repeats", type=int, default=7)
+    ap.add_argument("--quick", action="store_true")
+    args = ap.parse_args(argv)
+
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from ematch_jax import native
+    from ematch_jax.model import layers
+
+    repeats = 2 if args.quick else args.repeats
+    rows = []
+    rng = np.random.default_rng(0)
+    for n, ci, co in (QUICK if args.quick else SHAPES):
+        x = jnp.asarray(rng.normal(size=(n, ci)), jnp.float32)
+        dy = jnp.asarray(rng.normal(size=(n, co)), jnp.float32)
+        w = jnp.asarray(rng.normal(size=(ci, co)) / np.sqrt(ci), jnp.float32)
+        flops = 2.0 * n * ci * co
+        row = {"shape": f"{n} x {ci} -> {co}", "gflop": round(flops / 1e9, 3),
+               "xla_input_grad_ms": round(_bench.timed(jax.jit(lambda dy, w: dy @ w.T), (dy, w), repeats), 2),
+               "xla_forward_ms": round(_bench.timed(jax.jit(lambda x, w: x @ w), (x, w), repeats), 2)}
+        if native.available():
+            grad = jax.jit(lambda dy, w: layers.dense_native(dy, w, transpose=True))
+            fwd = jax.jit(lambda x, w: layers.dense_native(x, w))
+            row["native_input_grad_ms"] = round(_bench.timed(grad, (dy, w), repeats), 2)
+            row["native_forward_ms"] = round(_bench.timed(fwd, (x, w), repeats), 2)
+            row["native_input_grad_gflops_per_s"] = round(flops / row["native_input_grad_ms"] / 1e6, 1)
+            row["native_input_grad_speedup"] = round(row["xla_input_grad_ms"] / row["native_input_grad_ms"], 2)
+        rows.append(row)
+        print(json.dumps(row), file=sys.stderr, flush=True)
+    out = {"benchmark": "dense", "jax": jax.__version__, "native_available": native.available(),
+           "native_unavailable_reason": native.unavailable_reason(), "repeats": repeats, "shapes": rows}
+    print(json.dumps(out, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
