@@ -245,3 +245,21 @@ def test_bench_conv_grad_quick(capsys):
         else:
             assert out["native_unavailable_reason"]
     assert "taps_ms" in out["shapes"][0] and "taps_ms" not in out["shapes"][1]  # stride 1, stride 2
+
+
+def test_bench_dense_quick(capsys):
+    """The dense micro-benchmark runs its smoke shapes and reports XLA's and the kernel's times."""
+    import json
+
+    import bench_dense
+
+    assert bench_dense.main(["--quick"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["benchmark"] == "dense" and len(out["shapes"]) == len(bench_dense.QUICK)
+    for row in out["shapes"]:
+        assert row["xla_input_grad_ms"] > 0 and row["xla_forward_ms"] > 0 and row["gflop"] > 0
+        if out["native_available"]:
+            assert row["native_input_grad_ms"] > 0 and row["native_forward_ms"] > 0
+            assert row["native_input_grad_speedup"] > 0
+        else:
+            assert out["native_unavailable_reason"]
