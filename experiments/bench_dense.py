@@ -44,7 +44,7 @@ def main(argv=None) -> int:
         dy = jnp.asarray(rng.normal(size=(n, co)), jnp.float32)
         w = jnp.asarray(rng.normal(size=(ci, co)) / np.sqrt(ci), jnp.float32)
         flops = 2.0 * n * ci * co
-        row = {"shape": f"{n} x {ci} -> {co}", "gflop": round(flops / 1e9, 3),
+        row = {"shape": f"{n} x {ci} -> {co}", "gflop": round(flops / 1e9, 6),
                "xla_input_grad_ms": round(_bench.timed(jax.jit(lambda dy, w: dy @ w.T), (dy, w), repeats), 2),
                "xla_forward_ms": round(_bench.timed(jax.jit(lambda x, w: x @ w), (x, w), repeats), 2)}
         if native.available():
