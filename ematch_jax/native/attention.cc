@@ -76,6 +76,7 @@ struct Problem {
   const float* mask;
   Rows Q(const float* x, int64_t g_) const { return Rows{x, qi + g_ * l, c}; }  // group g_'s query rows of x
   Rows K(const float* x, int64_t g_) const { return Rows{x, ki + g_ * m, c}; }  // its key rows of x
+  float* KeyRow(float* x, int64_t g_, int64_t j) const { return x + static_cast<int64_t>(ki[g_ * m + j]) * c; }
   int64_t PackedFloats() const { return Panels(m) * c * kPanel; }
   // row (M scores of query i of group g_) += its mask row
   void AddMask(int64_t g_, int64_t i, float* row) const {
@@ -300,10 +301,9 @@ ffi::Error AttentionBwd(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> q, ffi::Buff
     for (int64_t b = part * blocks / parts; b < (part + 1) * blocks / parts; ++b)
       BwdBlock(p, gr, kt, vt, g, b * kRows, std::min(p.l, (b + 1) * kRows), s, tt, og, dk_acc, dv_acc);
     if (small) {
-      const Rows kr = p.K(gr.dk, g), vr = p.K(gr.dv, g);
       for (int64_t j = 0; j < p.m; ++j) {
-        std::copy(dk_acc + j * p.c, dk_acc + (j + 1) * p.c, const_cast<float*>(kr[j]));
-        std::copy(dv_acc + j * p.c, dv_acc + (j + 1) * p.c, const_cast<float*>(vr[j]));
+        std::copy(dk_acc + j * p.c, dk_acc + (j + 1) * p.c, p.KeyRow(gr.dk, g, j));
+        std::copy(dv_acc + j * p.c, dv_acc + (j + 1) * p.c, p.KeyRow(gr.dv, g, j));
       }
     }
   });
@@ -312,9 +312,8 @@ ffi::Error AttentionBwd(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> q, ffi::Buff
     ParallelFor(pool, p.g * chunks, threads, [&](int64_t t) {
       const int64_t g = t / chunks, j0 = (t % chunks) * kPanel, j1 = std::min(p.m, j0 + kPanel);
       for (int which = 0; which < 2; ++which) {
-        const Rows dst = p.K(which ? gr.dv : gr.dk, g);
         for (int64_t j = j0; j < j1; ++j) {
-          float* row = const_cast<float*>(dst[j]);
+          float* row = p.KeyRow(which ? gr.dv : gr.dk, g, j);
           const float* src = acc.get() + (g * parts * 2 + which) * mc + j * p.c;
           std::copy(src, src + p.c, row);
           for (int64_t part = 1; part < parts; ++part) {

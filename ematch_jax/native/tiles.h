@@ -19,10 +19,10 @@ namespace ematch_native {
 // accumulator arrays in registers (left to itself, GCC 12 keeps them in memory: half the speed).
 #define EMATCH_UNROLL _Pragma("GCC unroll 16")
 
-constexpr int kTileRows = 6;   // queries per micro-tile
-constexpr int kTileVecs = 4;   // 16-float vectors per micro-tile row: 64 keys or channels
-constexpr int64_t kPanel = 16 * kTileVecs;  // keys per packed panel
-constexpr int64_t kKeys = 256; // keys per block
+constexpr int kTileRows = 6;   // rows per micro-tile (queries; rows of x)
+constexpr int kTileVecs = 4;   // 16-float vectors per micro-tile row: 64 columns (keys, channels, outputs)
+constexpr int64_t kPanel = 16 * kTileVecs;  // columns per packed panel
+constexpr int64_t kKeys = 256; // columns (Scores) or inner rows (Weighted) per block
 
 // Feature rows through a row table: row i is base + rows[i] * c.
 struct Rows {
