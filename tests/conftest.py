@@ -92,13 +92,13 @@ def cached_predictors():
 
 def need_native_kernels():
     """Skip unless the native CPU kernels (``ematch_jax.native``) run here; under ``CI=true`` on an x86-64
-    machine with AVX-512 (CI's, with g++), fail instead: there they must build."""
+    machine with AVX-512F or AVX2 + FMA (CI's, with g++), fail instead: there they must build."""
     from ematch_jax import native
 
     if native.available():
         return
     reason = f"native CPU kernels unavailable: {native.unavailable_reason()}"
-    if (os.environ.get("CI", "").lower() == "true" and native._cpu_has_avx512f()
+    if (os.environ.get("CI", "").lower() == "true" and native._supported_cpu()
             and os.environ.get("EMATCH_JAX_NATIVE", "1") != "0"):
         pytest.fail(reason)
     pytest.skip(reason)

@@ -172,7 +172,7 @@ def test_build_failure_is_reported_not_raised(tmp_path, monkeypatch):
     monkeypatch.setattr(native, "_STATE", {})
     monkeypatch.setenv("EMATCH_JAX_CACHE", str(tmp_path / "cache"))
     monkeypatch.setenv("CXX", "false")
-    monkeypatch.setattr(native, "_cpu_has_avx512f", lambda: True)
+    monkeypatch.setattr(native, "instruction_set", lambda: "avx2")
     monkeypatch.setattr(native, "_compiler", lambda: "/bin/false")
     with pytest.warns(RuntimeWarning, match="not used"):
         assert not cw.available()

@@ -246,8 +246,10 @@ def test_full_attention_query_chunks(n_q, rows):
         check_grads(lambda a, b, c: full_attention(a, b, c, chunk_rows=rows), (q, k, v), order=1,
                     modes=("rev",), eps=1e-6)
     q32, k32, v32 = (jnp.asarray(x, jnp.float32) for x in (q, k, v))
-    np.testing.assert_array_equal(full_attention(q32, k32, v32, chunk_rows=rows),
-                                  full_attention(q32, k32, v32, chunk_rows=None))
+    # float32: equal but for the order XLA's matrix product sums in for another row count (bitwise on
+    # AVX-512 machines, within a few ulps on AVX2 ones)
+    np.testing.assert_allclose(full_attention(q32, k32, v32, chunk_rows=rows),
+                               full_attention(q32, k32, v32, chunk_rows=None), rtol=0, atol=1e-6)
 
 
 def test_conv_shared_input_equals_separate_convs():

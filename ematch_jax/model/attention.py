@@ -139,8 +139,9 @@ def full_attention(q: jax.Array, k: jax.Array, v: jax.Array, *, chunk_rows: int 
     ``1/sqrt(C)``.
 
     ``chunk_rows``: compute the queries in chunks of about this many rows with ``lax.map`` (each
-    row's arithmetic is unchanged, so the values are identical; the backward pass runs chunk by
-    chunk too). ``-1`` (default): where :func:`native_applies`, the native kernel (derivatives from
+    row's arithmetic is unchanged, so the values agree to the order XLA's matrix product sums in for
+    another row count: bitwise on the AVX-512 CPUs measured, within a few float32 ulps on AVX2; the
+    backward pass runs chunk by chunk too). ``-1`` (default): where :func:`native_applies`, the native kernel (derivatives from
     the chunks), else :data:`QUERY_CHUNK_ROWS` on CPU, one pass elsewhere (GPUs and TPUs run the
     whole matrix in one kernel); ``None`` or 0: one pass.
     """

@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ematch_jax.native import _cpu_has_avx512f, available, disabled, library_path, unavailable_reason  # noqa: F401
+from ematch_jax.native import available, disabled, library_path, unavailable_reason  # noqa: F401
 
 __all__ = ["available", "conv_weight_grad", "disabled", "library_path", "unavailable_reason", "TARGET"]
 

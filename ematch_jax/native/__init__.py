@@ -1,5 +1,5 @@
-"""Native CPU kernels for XLA's typed FFI (``jax.ffi``): small C++ sources (AVX-512) next to this file,
-compiled on first use with the machine's C++ compiler into one shared library.
+"""Native CPU kernels for XLA's typed FFI (``jax.ffi``): small C++ sources (x86-64, AVX-512 or AVX2) next to
+this file, compiled on first use with the machine's C++ compiler into one shared library.
 
 =========================  ===============================================  ==========================================
 source                     handler, registered as                           called from
@@ -13,16 +13,24 @@ source                     handler, registered as                           call
 ``dense.cc``               ``EmatchDenseF32``, ``ematch_jax_dense_f32``     :mod:`ematch_jax.model.layers` (input gradients)
 =========================  ===============================================  ==========================================
 
-``parallel.h``: the thread-pool loop the kernels share; ``tiles.h``: the register-tiled products of
-``attention.cc`` and ``dense.cc``.
+``parallel.h``: the thread-pool loop the kernels share; ``simd.h``: the vector operations they are
+written in, for either instruction set; ``tiles.h``: the register-tiled products of ``attention.cc``
+and ``dense.cc``.
 
-Build: ``c++ -O3 -std=c++17 -mavx512f -mfma -shared -fPIC`` with jaxlib's FFI headers, into
+Instruction set: the best of :data:`INSTRUCTION_SETS` that this CPU has (``/proc/cpuinfo``):
+AVX-512F (16 lanes, 32 registers: 6 x 64 tiles) or else AVX2 with FMA (8 lanes, 16 registers: 6 x 16
+tiles), or the one ``EMATCH_JAX_NATIVE_ISA`` names (``avx512f`` or ``avx2``; e.g. to test the AVX2
+build on an AVX-512 machine). The two builds agree to rounding: each product's output is the same
+sequence of multiply-adds, but sums across vector lanes are reduced in another order.
+
+Build: ``c++ -O3 -std=c++17 -shared -fPIC`` and the set's flags (``-mavx512f -mfma`` or ``-mavx2 -mfma``)
+with jaxlib's FFI headers, into
 ``$EMATCH_JAX_CACHE`` (default ``~/.cache/ematch_jax``; a folder under the temporary folder where
 that cannot be made) under a name that hashes the sources, the flags and the jaxlib version, so a
 changed source or a new jaxlib builds afresh; a finished library is renamed into place, so
 concurrent first uses never load a half-written file. About 10 s, once.
 
-:func:`available` is False (and the callers keep XLA's own programs) where the CPU lacks AVX-512F,
+:func:`available` is False (and the callers keep XLA's own programs) where the CPU has neither set,
 where no compiler or header is found, where the build fails (a warning says why, once), or where the
 environment sets ``EMATCH_JAX_NATIVE=0``. Every kernel sums in a fixed order whatever the thread
 count (the same inputs give the same bits); its other threads are tasks on XLA's own CPU thread pool.
@@ -45,10 +53,11 @@ import threading
 import warnings
 from pathlib import Path
 
-__all__ = ["available", "disabled", "library_path", "unavailable_reason", "SOURCES", "TARGETS"]
+__all__ = ["available", "build_flags", "disabled", "instruction_set", "library_path", "loaded_instruction_set",
+           "unavailable_reason", "INSTRUCTION_SETS", "SOURCES", "TARGETS"]
 
 SOURCES = tuple(Path(__file__).with_name(name) for name in ("conv_weight_grad.cc", "local_correlation.cc", "attention.cc", "dense.cc"))
-HEADERS = tuple(Path(__file__).with_name(name) for name in ("parallel.h", "tiles.h"))
+HEADERS = tuple(Path(__file__).with_name(name) for name in ("parallel.h", "simd.h", "tiles.h"))
 #: FFI target name -> the library's handler symbol
 TARGETS = {
     "ematch_jax_conv_weight_grad_f32": "EmatchConvWeightGradF32",
@@ -58,24 +67,51 @@ TARGETS = {
     "ematch_jax_attention_bwd_f32": "EmatchAttentionBwdF32",
     "ematch_jax_dense_f32": "EmatchDenseF32",
 }
-FLAGS = ("-O3", "-std=c++17", "-mavx512f", "-mfma", "-shared", "-fPIC")
+FLAGS = ("-O3", "-std=c++17", "-shared", "-fPIC")
+#: instruction set -> (the CPU flags it needs, in /proc/cpuinfo; its compiler flags), best first
+INSTRUCTION_SETS = {
+    "avx512f": (("avx512f", "fma"), ("-mavx512f", "-mfma")),
+    "avx2": (("avx2", "fma"), ("-mavx2", "-mfma")),
+}
 
 _LOCK = threading.Lock()
 _STATE: dict = {}  # "lib": the loaded library, "error": why it is unavailable
 _DISABLED = threading.local()  # .depth > 0 inside `with disabled():`
 
 
-def _cpu_has_avx512f() -> bool:
+def _cpu_flags() -> frozenset:
+    """This CPU's feature flags (``/proc/cpuinfo``); empty off x86-64 or where that cannot be read."""
     if platform.machine().lower() not in ("x86_64", "amd64"):
-        return False
+        return frozenset()
     try:
         with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as f:
             for line in f:
                 if line.startswith("flags"):
-                    return "avx512f" in line.split()
+                    return frozenset(line.split(":", 1)[-1].split())
     except OSError:
-        return False
-    return False
+        pass
+    return frozenset()
+
+
+def instruction_set() -> str | None:
+    """The instruction set the kernels are built for here: ``EMATCH_JAX_NATIVE_ISA`` if set (it must be
+    one of :data:`INSTRUCTION_SETS`, and this CPU must have it), else the best this CPU has; None if
+    it has none of them. Raises ``ValueError`` for an unknown name."""
+    cpu = _cpu_flags()
+    asked = os.environ.get("EMATCH_JAX_NATIVE_ISA", "").strip().lower()
+    if asked:
+        if asked not in INSTRUCTION_SETS:
+            raise ValueError(f"EMATCH_JAX_NATIVE_ISA={asked!r}: expected one of {', '.join(INSTRUCTION_SETS)}")
+        return asked if set(INSTRUCTION_SETS[asked][0]) <= cpu else None
+    for name, (needs, _) in INSTRUCTION_SETS.items():
+        if set(needs) <= cpu:
+            return name
+    return None
+
+
+def build_flags(isa: str) -> tuple:
+    """The compiler flags of the build for ``isa`` (a key of :data:`INSTRUCTION_SETS`)."""
+    return FLAGS + INSTRUCTION_SETS[isa][1]
 
 
 def _cache_dir() -> Path:
@@ -92,20 +128,22 @@ def _compiler() -> str | None:
     return None
 
 
-def library_path() -> Path:
-    """Where the compiled library for these sources, these flags and this jaxlib lives (built or not)."""
+def library_path(isa: str | None = None) -> Path:
+    """Where the compiled library for these sources, the flags of ``isa`` (default: :func:`instruction_set`,
+    or AVX-512F where there is none) and this jaxlib lives (built or not)."""
     import jaxlib
 
+    isa = isa or instruction_set() or "avx512f"
     digest = hashlib.sha256()
     for source in SOURCES + HEADERS:
         digest.update(source.name.encode())
         digest.update(source.read_bytes())
-    digest.update(" ".join(FLAGS).encode())
+    digest.update(" ".join(build_flags(isa)).encode())
     digest.update(getattr(jaxlib, "__version__", "?").encode())
-    return _cache_dir() / f"ematch_native-{digest.hexdigest()[:16]}.so"
+    return _cache_dir() / f"ematch_native-{isa}-{digest.hexdigest()[:16]}.so"
 
 
-def _build(target: Path) -> None:
+def _build(target: Path, isa: str) -> None:
     import jax.ffi
 
     cxx = _compiler()
@@ -115,7 +153,7 @@ def _build(target: Path) -> None:
     fd, tmp = tempfile.mkstemp(prefix=target.stem + ".", suffix=".tmp", dir=target.parent)
     os.close(fd)
     try:
-        cmd = [cxx, *FLAGS, "-I", include, *map(str, SOURCES), "-o", tmp]
+        cmd = [cxx, *build_flags(isa), "-I", include, *map(str, SOURCES), "-o", tmp]
         done = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
         if done.returncode != 0:
             raise RuntimeError(f"{' '.join(cmd)} failed ({done.returncode}):\n{done.stderr[-2000:]}")
@@ -129,14 +167,17 @@ def _load():
     """The loaded library, with its handlers registered as :data:`TARGETS`; raises why not."""
     if os.environ.get("EMATCH_JAX_NATIVE", "1") == "0":
         raise RuntimeError("disabled by EMATCH_JAX_NATIVE=0")
-    if not _cpu_has_avx512f():
-        raise RuntimeError("this CPU has no AVX-512F")
+    isa = instruction_set()
+    if isa is None:
+        asked = os.environ.get("EMATCH_JAX_NATIVE_ISA", "").strip()
+        raise RuntimeError(f"this CPU lacks EMATCH_JAX_NATIVE_ISA={asked}" if asked else
+                           "this CPU has neither AVX-512F nor AVX2 with FMA")
     for source in SOURCES + HEADERS:
         if not source.is_file():
             raise RuntimeError(f"{source} is missing")
     import jax
 
-    path = library_path()
+    path = library_path(isa)
     if not path.is_file():
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
@@ -144,8 +185,9 @@ def _load():
             path = Path(tempfile.gettempdir()) / f"ematch_jax-{os.getuid()}" / path.name
             path.parent.mkdir(parents=True, exist_ok=True)
         if not path.is_file():
-            _build(path)
+            _build(path, isa)
     lib = ctypes.cdll.LoadLibrary(str(path))
+    _STATE["isa"] = isa
     for target, symbol in TARGETS.items():
         jax.ffi.register_ffi_target(target, jax.ffi.pycapsule(getattr(lib, symbol)), platform="cpu")
     return lib
@@ -173,10 +215,24 @@ def available() -> bool:
                 _STATE["lib"] = _load()
             except Exception as e:  # noqa: BLE001 - any failure means XLA's own programs are used
                 _STATE["error"] = f"{type(e).__name__}: {e}"
-                if os.environ.get("EMATCH_JAX_NATIVE", "1") != "0" and _cpu_has_avx512f():
+                if os.environ.get("EMATCH_JAX_NATIVE", "1") != "0" and _supported_cpu():
                     warnings.warn(f"ematch_jax/native: the native CPU kernels are not used ({_STATE['error']})",
                                   RuntimeWarning, stacklevel=2)
         return "lib" in _STATE
+
+
+def _supported_cpu() -> bool:
+    """Whether this CPU has an instruction set the kernels are written for, so that their absence is worth
+    a warning (also True for a bad ``EMATCH_JAX_NATIVE_ISA``, which the warning then names)."""
+    try:
+        return instruction_set() is not None
+    except ValueError:
+        return True
+
+
+def loaded_instruction_set() -> str | None:
+    """The instruction set of the loaded library (None while :func:`available` is False or not asked)."""
+    return _STATE.get("isa") if "lib" in _STATE else None
 
 
 def unavailable_reason() -> str | None:

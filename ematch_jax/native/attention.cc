@@ -1,4 +1,5 @@
-// Single-head softmax attention over independent groups on x86-64 CPUs with AVX-512, for XLA's typed FFI:
+// Single-head softmax attention over independent groups on x86-64 CPUs (AVX-512 or AVX2, simd.h), for XLA's
+// typed FFI:
 //
 //   out[qi[g, i], :] = sum_j softmax_j(scale * q[qi[g, i], :] . k[ki[g, j], :] + mask[g % W, i, j]) v[ki[g, j], :]
 //
@@ -15,11 +16,11 @@
 //
 // Forward work: tasks of (group, block of kRows queries), claimed by the calling thread and up to
 // (threads - 1) tasks on XLA's thread pool; a small group (a window: at most kGroupScores scores) is one
-// task. Keys are first transposed into panels of 64 keys, (C, 64) each, so that a score tile streams one
-// contiguous panel (a small group's into its task's own buffer, which stays in L2). A task computes its
-// (kRows, M) score block (in L2) in tiles of 6 queries x 64 keys (24 AVX-512 accumulators, key blocks of
-// kKeys reused across the query tiles), takes each row's max, exponent and sum, then accumulates P v in
-// tiles of 6 queries x 64 channels over the same key blocks and divides by the sums.
+// task. Keys are first transposed into panels of kPanel keys, (C, kPanel) each (64; AVX2 16), so that a
+// score tile streams one contiguous panel (a small group's into its task's own buffer, which stays in L2).
+// A task computes its (kRows, M) score block (in L2) in tiles of 6 queries x kPanel keys (tiles.h; key
+// blocks of kKeys reused across the query tiles), takes each row's max, exponent and sum, then accumulates
+// P v in tiles of 6 queries x kPanel channels over the same key blocks and divides by the sums.
 //
 // Backward work, per block of kRows queries: S = q k^T again (k packed as above), P = exp(S + mask - lse),
 // dP = dout v^T (v packed likewise), dS = scale P (dP - rowsum(dout * out)); dq = dS k for the block, and
@@ -28,8 +29,6 @@
 // with its own accumulators, which are added in part order at the end.
 //
 // Every output is one fixed sequence of float32 operations: the same bits on any number of threads.
-#include <immintrin.h>
-
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
@@ -37,6 +36,7 @@
 #include <vector>
 
 #include "parallel.h"
+#include "simd.h"
 #include "tiles.h"
 #include "xla/ffi/api/ffi.h"
 
@@ -51,20 +51,19 @@ constexpr int64_t kParts = 8;  // backward of a larger group: its query blocks i
 
 // exp(x) for x <= 0 (scores minus their row maximum), to about 1 ulp: 2^n * p(r), r = x - n ln2 in
 // [-ln2/2, ln2/2], p the degree-6 Taylor polynomial; below -87.3 the result flushes towards 0.
-inline __m512 ExpNonPositive(__m512 x) {
-  x = _mm512_max_ps(x, _mm512_set1_ps(-87.3f));
-  const __m512 n = _mm512_roundscale_ps(_mm512_mul_ps(x, _mm512_set1_ps(1.44269504088896341f)),
-                                        _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
-  __m512 r = _mm512_fnmadd_ps(n, _mm512_set1_ps(0.693359375f), x);
-  r = _mm512_fnmadd_ps(n, _mm512_set1_ps(-2.12194440e-4f), r);
-  __m512 p = _mm512_set1_ps(1.0f / 720);
-  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.0f / 120));
-  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.0f / 24));
-  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.0f / 6));
-  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(0.5f));
-  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.0f));
-  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.0f));
-  return _mm512_scalef_ps(p, n);
+inline Vec ExpNonPositive(Vec x) {
+  x = Max(x, Set1(-87.3f));
+  const Vec n = RoundNearest(Mul(x, Set1(1.44269504088896341f)));
+  Vec r = Fnma(n, Set1(0.693359375f), x);
+  r = Fnma(n, Set1(-2.12194440e-4f), r);
+  Vec p = Set1(1.0f / 720);
+  p = Fma(p, r, Set1(1.0f / 120));
+  p = Fma(p, r, Set1(1.0f / 24));
+  p = Fma(p, r, Set1(1.0f / 6));
+  p = Fma(p, r, Set1(0.5f));
+  p = Fma(p, r, Set1(1.0f));
+  p = Fma(p, r, Set1(1.0f));
+  return Ldexp(p, n);
 }
 
 struct Problem {
@@ -81,9 +80,9 @@ struct Problem {
   // row (M scores of query i of group g_) += its mask row
   void AddMask(int64_t g_, int64_t i, float* row) const {
     const float* mr = mask + ((g_ % w) * l + i) * m;
-    for (int64_t j = 0; j < m; j += 16) {
-      const __mmask16 k = Mask(m - j);
-      _mm512_mask_storeu_ps(row + j, k, _mm512_add_ps(_mm512_maskz_loadu_ps(k, row + j), _mm512_maskz_loadu_ps(k, mr + j)));
+    for (int64_t j = 0; j < m; j += kLanes) {
+      const Tail k = TailOf(m - j);
+      StoreTail(k, row + j, Add(LoadTail(k, row + j), LoadTail(k, mr + j)));
     }
   }
 };
@@ -94,10 +93,10 @@ inline bool Same(ffi::Span<const int64_t> a, ffi::Span<const int64_t> b) {
 
 // dst[:c] = src[:c] * f
 inline void ScaledCopy(const float* src, float f, int64_t c, float* dst) {
-  const __m512 fv = _mm512_set1_ps(f);
-  for (int64_t j = 0; j < c; j += 16) {
-    const __mmask16 k = Mask(c - j);
-    _mm512_mask_storeu_ps(dst + j, k, _mm512_mul_ps(_mm512_maskz_loadu_ps(k, src + j), fv));
+  const Vec fv = Set1(f);
+  for (int64_t j = 0; j < c; j += kLanes) {
+    const Tail k = TailOf(c - j);
+    StoreTail(k, dst + j, Mul(LoadTail(k, src + j), fv));
   }
 }
 
@@ -111,21 +110,21 @@ void Block(const Problem& p, const float* kt, int64_t g, int64_t i0, int64_t i1,
   for (int64_t r = 0; r < rows; ++r) {
     float* row = s + r * m;
     if (p.masked) p.AddMask(g, i0 + r, row);
-    __m512 mx = _mm512_set1_ps(-INFINITY);
-    for (int64_t j = 0; j < m; j += 16) {
-      const __mmask16 k = Mask(m - j);
-      mx = _mm512_mask_max_ps(mx, k, mx, _mm512_maskz_loadu_ps(k, row + j));
+    Vec mx = Set1(-INFINITY);
+    for (int64_t j = 0; j < m; j += kLanes) {
+      const Tail k = TailOf(m - j);
+      mx = Select(k, Max(mx, LoadTail(k, row + j)), mx);
     }
-    const float top = _mm512_reduce_max_ps(mx);
-    const __m512 mv = _mm512_set1_ps(top);
-    __m512 sum = _mm512_setzero_ps();
-    for (int64_t j = 0; j < m; j += 16) {
-      const __mmask16 k = Mask(m - j);
-      const __m512 e = ExpNonPositive(_mm512_sub_ps(_mm512_maskz_loadu_ps(k, row + j), mv));
-      _mm512_mask_storeu_ps(row + j, k, e);
-      sum = _mm512_mask_add_ps(sum, k, sum, e);
+    const float top = ReduceMax(mx);
+    const Vec mv = Set1(top);
+    Vec sum = Zero();
+    for (int64_t j = 0; j < m; j += kLanes) {
+      const Tail k = TailOf(m - j);
+      const Vec e = ExpNonPositive(Sub(LoadTail(k, row + j), mv));
+      StoreTail(k, row + j, e);
+      sum = Select(k, Add(sum, e), sum);
     }
-    const float total = _mm512_reduce_add_ps(sum);
+    const float total = ReduceAdd(sum);
     inv[r] = 1.0f / total;
     lse[qr.rows[i0 + r]] = top + std::log(total);
   }
@@ -218,23 +217,23 @@ void BwdBlock(const Problem& p, const Grads& gr, const float* kt, const float* v
   const Rows qr = p.Q(p.q, g), dor = p.Q(gr.dout, g), orow = p.Q(gr.o, g);
   Scores(qr, i0, rows, kt, m, p.scale, s);
   Scores(dor, i0, rows, vt, m, 1.0f, t);
-  const __m512 sc = _mm512_set1_ps(p.scale);
+  const Vec sc = Set1(p.scale);
   for (int64_t r = 0; r < rows; ++r) {
     float* pr = s + r * m;
     float* dp = t + r * m;
     if (p.masked) p.AddMask(g, i0 + r, pr);
-    const __m512 top = _mm512_set1_ps(gr.lse[qr.rows[i0 + r]]);
-    __m512 dot = _mm512_setzero_ps();
-    for (int64_t j = 0; j < c; j += 16) {
-      const __mmask16 k = Mask(c - j);
-      dot = _mm512_fmadd_ps(_mm512_maskz_loadu_ps(k, dor[i0 + r] + j), _mm512_maskz_loadu_ps(k, orow[i0 + r] + j), dot);
+    const Vec top = Set1(gr.lse[qr.rows[i0 + r]]);
+    Vec dot = Zero();
+    for (int64_t j = 0; j < c; j += kLanes) {
+      const Tail k = TailOf(c - j);
+      dot = Fma(LoadTail(k, dor[i0 + r] + j), LoadTail(k, orow[i0 + r] + j), dot);
     }
-    const __m512 d = _mm512_set1_ps(_mm512_reduce_add_ps(dot));
-    for (int64_t j = 0; j < m; j += 16) {
-      const __mmask16 k = Mask(m - j);
-      const __m512 e = ExpNonPositive(_mm512_sub_ps(_mm512_maskz_loadu_ps(k, pr + j), top));
-      _mm512_mask_storeu_ps(pr + j, k, e);
-      _mm512_mask_storeu_ps(dp + j, k, _mm512_mul_ps(_mm512_mul_ps(e, sc), _mm512_sub_ps(_mm512_maskz_loadu_ps(k, dp + j), d)));
+    const Vec d = Set1(ReduceAdd(dot));
+    for (int64_t j = 0; j < m; j += kLanes) {
+      const Tail k = TailOf(m - j);
+      const Vec e = ExpNonPositive(Sub(LoadTail(k, pr + j), top));
+      StoreTail(k, pr + j, e);
+      StoreTail(k, dp + j, Mul(Mul(e, sc), Sub(LoadTail(k, dp + j), d)));
     }
   }
   Weighted(t, m, 1, rows, m, p.K(p.k, g), og, false);
@@ -318,9 +317,9 @@ ffi::Error AttentionBwd(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> q, ffi::Buff
           std::copy(src, src + p.c, row);
           for (int64_t part = 1; part < parts; ++part) {
             src += 2 * mc;
-            for (int64_t x = 0; x < p.c; x += 16) {
-              const __mmask16 k = Mask(p.c - x);
-              _mm512_mask_storeu_ps(row + x, k, _mm512_add_ps(_mm512_maskz_loadu_ps(k, row + x), _mm512_maskz_loadu_ps(k, src + x)));
+            for (int64_t x = 0; x < p.c; x += kLanes) {
+              const Tail k = TailOf(p.c - x);
+              StoreTail(k, row + x, Add(LoadTail(k, row + x), LoadTail(k, src + x)));
             }
           }
         }

@@ -1,4 +1,5 @@
-// Weight gradient of a 2-D NHWC float32 convolution on x86-64 CPUs with AVX-512, for XLA's typed FFI.
+// Weight gradient of a 2-D NHWC float32 convolution on x86-64 CPUs (AVX-512 or AVX2, simd.h), for XLA's
+// typed FFI.
 //
 //   dw[i, j, c, o] = sum_{n, ho, wo} x[n, sh*ho + i - ph, sw*wo + j - pw, c] * dy[n, ho, wo, o]
 //
@@ -9,10 +10,10 @@
 //
 // Work: the output rows of each image are cut into bands of `rows` rows (0: as many, up to 4, as keep
 // a band's x rows within about 600 KB). For one band, every tap (i, j) and every tile of CT input
-// channels x 16*NV output channels keeps its CT*NV AVX-512 accumulators in registers while it walks the
-// band's rows and columns (one 16-wide load of dy per vector, one broadcast of x per input channel,
-// CT*NV fused multiply-adds per output pixel), then adds them to the band's partial sum. The band's x
-// and dy rows stay in L2 across taps and tiles.
+// channels x kLanes*NV output channels keeps its CT*NV vector accumulators in registers while it walks
+// the band's rows and columns (one load of dy per vector, one broadcast of x per input channel, CT*NV
+// fused multiply-adds per output pixel), then adds them to the band's partial sum. The band's x and dy
+// rows stay in L2 across taps and tiles.
 //
 // Determinism: the bands are grouped into at most kParts contiguous parts; each part sums its bands in
 // order into its own buffer, and the parts are added in order at the end. Which thread runs a part
@@ -20,17 +21,16 @@
 //
 // Threads: the calling thread and up to (threads - 1) tasks on XLA's own CPU thread pool claim parts
 // (parallel.h's ParallelFor, which cannot deadlock).
-#include <immintrin.h>
-
 #include <algorithm>
 #include <cstdint>
 #include <memory>
 
 #include "parallel.h"
+#include "simd.h"
 #include "xla/ffi/api/ffi.h"
 
 namespace ffi = xla::ffi;
-using ematch_native::ParallelFor;
+using namespace ematch_native;  // NOLINT: ParallelFor and the vectors
 
 namespace {
 
@@ -43,36 +43,36 @@ struct Geometry {
   int64_t sh, sw, ph, pw;
 };
 
-// acc[c][v] += x[wx(wo), c] * dy[wo, 16 v : 16 v + 16] over the columns [wlo, whi) of one row pair.
+// acc[c][v] += x[wx(wo), c] * dy[wo, kLanes v : kLanes (v + 1)] over the columns [wlo, whi) of one row pair.
 template <int NV, int CT>
 inline void RowTile(const float* __restrict xr, const float* __restrict dr, int64_t wlo, int64_t whi,
-                    int64_t xstep, int64_t co, __mmask16 last, __m512* __restrict sums) {
-  // A local copy: __m512 may alias float, so accumulating through `sums` would store every
+                    int64_t xstep, int64_t co, Tail last, Vec* __restrict sums) {
+  // A local copy: a vector may alias float, so accumulating through `sums` would store every
   // accumulator back to memory at each column (half the speed).
-  __m512 acc[CT * NV];
+  Vec acc[CT * NV];
 #pragma GCC unroll 64
   for (int k = 0; k < CT * NV; ++k) acc[k] = sums[k];
   for (int64_t wo = wlo; wo < whi; ++wo) {
     const float* xp = xr + wo * xstep;
     const float* dp = dr + wo * co;
-    __m512 d[NV];
-    for (int v = 0; v < NV - 1; ++v) d[v] = _mm512_loadu_ps(dp + 16 * v);
-    d[NV - 1] = _mm512_maskz_loadu_ps(last, dp + 16 * (NV - 1));
+    Vec d[NV];
+    for (int v = 0; v < NV - 1; ++v) d[v] = Load(dp + kLanes * v);
+    d[NV - 1] = LoadTail(last, dp + kLanes * (NV - 1));
     for (int c = 0; c < CT; ++c) {
-      const __m512 b = _mm512_set1_ps(xp[c]);
-      for (int v = 0; v < NV; ++v) acc[c * NV + v] = _mm512_fmadd_ps(b, d[v], acc[c * NV + v]);
+      const Vec b = Set1(xp[c]);
+      for (int v = 0; v < NV; ++v) acc[c * NV + v] = Fma(b, d[v], acc[c * NV + v]);
     }
   }
 #pragma GCC unroll 64
   for (int k = 0; k < CT * NV; ++k) sums[k] = acc[k];
 }
 
-// One tap and one CT x 16*NV tile over the rows [h0, h1) of image n, added into dw.
+// One tap and one CT x kLanes*NV tile over the rows [h0, h1) of image n, added into dw.
 template <int NV, int CT>
 void BandTile(const Geometry& g, const float* x, const float* dy, float* dw, int64_t n, int64_t h0,
-              int64_t h1, int64_t i, int64_t j, int64_t c0, int64_t o0, __mmask16 last) {
-  __m512 acc[CT * NV];
-  for (int k = 0; k < CT * NV; ++k) acc[k] = _mm512_setzero_ps();
+              int64_t h1, int64_t i, int64_t j, int64_t c0, int64_t o0, Tail last) {
+  Vec acc[CT * NV];
+  for (int k = 0; k < CT * NV; ++k) acc[k] = Zero();
   // columns with 0 <= sw * wo + j - pw < w
   const int64_t lead = g.pw - j;
   const int64_t wlo = lead > 0 ? (lead + g.sw - 1) / g.sw : 0;
@@ -90,31 +90,35 @@ void BandTile(const Geometry& g, const float* x, const float* dy, float* dw, int
   float* out = dw + ((i * g.kw + j) * g.ci + c0) * g.co + o0;
   for (int c = 0; c < CT; ++c) {
     float* op = out + c * g.co;
-    for (int v = 0; v < NV - 1; ++v)
-      _mm512_storeu_ps(op + 16 * v, _mm512_add_ps(_mm512_loadu_ps(op + 16 * v), acc[c * NV + v]));
+    for (int v = 0; v < NV - 1; ++v) Store(op + kLanes * v, Add(Load(op + kLanes * v), acc[c * NV + v]));
     const int v = NV - 1;
-    _mm512_mask_storeu_ps(op + 16 * v, last,
-                          _mm512_add_ps(_mm512_maskz_loadu_ps(last, op + 16 * v), acc[c * NV + v]));
+    StoreTail(last, op + kLanes * v, Add(LoadTail(last, op + kLanes * v), acc[c * NV + v]));
   }
 }
 
 // BandTile with a run-time tile height ct <= CT (the input channels left over at the end).
 template <int NV, int CT>
 void BandTileUpTo(const Geometry& g, const float* x, const float* dy, float* dw, int64_t n, int64_t h0,
-                  int64_t h1, int64_t i, int64_t j, int64_t c0, int64_t o0, __mmask16 last, int64_t ct) {
+                  int64_t h1, int64_t i, int64_t j, int64_t c0, int64_t o0, Tail last, int64_t ct) {
   if constexpr (CT > 1) {
     if (ct < CT) return BandTileUpTo<NV, CT - 1>(g, x, dy, dw, n, h0, h1, i, j, c0, o0, last, ct);
   }
   BandTile<NV, CT>(g, x, dy, dw, n, h0, h1, i, j, c0, o0, last);
 }
 
-// Tile height for NV output vectors: CT * NV accumulators, plus NV dy vectors and a broadcast, of 32.
+// Tile height for NV output vectors: CT * NV accumulators, plus NV dy vectors and a broadcast, of the
+// 32 registers (AVX2: 16; at most 3 vectors there).
 template <int NV>
-constexpr int TileHeight() { return NV == 1 ? 16 : NV == 2 ? 12 : NV == 3 ? 8 : 6; }
+constexpr int TileHeight() {
+  if constexpr (kRegisters == 32) return NV == 1 ? 16 : NV == 2 ? 12 : NV == 3 ? 8 : 6;
+  return NV == 1 ? 12 : NV == 2 ? 6 : 4;
+}
+constexpr int kMaxTileVecs = kRegisters == 32 ? 4 : 3;  // vectors of the widest tile
+constexpr int kWideTileVecs = 2;  // vectors of the tiles of outputs wider than kMaxTileVecs vectors
 
 template <int NV>
 void BandColumns(const Geometry& g, const float* x, const float* dy, float* dw, int64_t n, int64_t h0,
-                 int64_t h1, int64_t o0, __mmask16 last) {
+                 int64_t h1, int64_t o0, Tail last) {
   constexpr int CT = TileHeight<NV>();
   for (int64_t i = 0; i < g.kh; ++i)
     for (int64_t j = 0; j < g.kw; ++j)
@@ -126,16 +130,16 @@ void BandColumns(const Geometry& g, const float* x, const float* dy, float* dw, 
 void Band(const Geometry& g, const float* x, const float* dy, float* dw, int64_t n, int64_t h0, int64_t h1) {
   for (int64_t o0 = 0; o0 < g.co;) {
     const int64_t rest = g.co - o0;
-    int nv = static_cast<int>(std::min<int64_t>(4, (rest + 15) / 16));
-    if (nv == 4 && rest > 64) nv = 2;  // wide outputs: 32-column tiles of 12 input channels
-    const int64_t width = std::min<int64_t>(rest, 16 * nv);
-    const int tail = static_cast<int>(width - 16 * (nv - 1));
-    const __mmask16 last = static_cast<__mmask16>((1u << tail) - 1u);
+    int nv = static_cast<int>(std::min<int64_t>(kMaxTileVecs, VectorsOf(rest)));
+    // wide outputs: tiles of 2 vectors (AVX-512: 32 columns of 12 input channels; AVX2: 16 of 6)
+    if (nv == kMaxTileVecs && rest > kLanes * kMaxTileVecs) nv = kWideTileVecs;
+    const int64_t width = std::min<int64_t>(rest, kLanes * nv);
+    const Tail last = LastTail(width);
     switch (nv) {
       case 1: BandColumns<1>(g, x, dy, dw, n, h0, h1, o0, last); break;
       case 2: BandColumns<2>(g, x, dy, dw, n, h0, h1, o0, last); break;
       case 3: BandColumns<3>(g, x, dy, dw, n, h0, h1, o0, last); break;
-      default: BandColumns<4>(g, x, dy, dw, n, h0, h1, o0, last); break;
+      default: BandColumns<kMaxTileVecs>(g, x, dy, dw, n, h0, h1, o0, last); break;
     }
     o0 += width;
   }

@@ -1,10 +1,12 @@
 // Dense layers, out (N, Co) = x (N, Ci) w (Ci, Co) (or x w^T for w (Co, Ci): the input gradient), on x86-64
-// CPUs with AVX-512, for XLA's typed FFI. Built and loaded by ematch_jax/native/__init__.py; called from
-// ematch_jax/model/layers.py (dense_native: the input gradients of the dense layers), which says why.
+// CPUs (AVX-512 or AVX2, simd.h), for XLA's typed FFI. Built and loaded by ematch_jax/native/__init__.py;
+// called from ematch_jax/model/layers.py (dense_native: the input gradients of the dense layers), which says
+// why.
 //
-// Work: w is packed once per call into panels of 64 output columns, (ceil(Co / 64), Ci, 64), on the calling
-// thread's buffers; tasks of kRows rows of x each compute their (kRows, Co) block of out straight into it
-// with tiles.h's Scores (6 x 64 micro-tiles, blocks of 256 output columns reused across the row tiles).
+// Work: w is packed once per call into panels of kPanel output columns (64; AVX2 16), (ceil(Co / kPanel),
+// Ci, kPanel), on the calling thread's buffers; tasks of kRows rows of x each compute their (kRows, Co)
+// block of out straight into it with tiles.h's Scores (6 x kPanel micro-tiles, blocks of 256 output
+// columns reused across the row tiles).
 // The calling thread and up to (threads - 1) tasks on XLA's thread pool claim the tasks. Every output is
 // the dot of one row and one column, summed over Ci in order: the same bits on any number of threads.
 #include <algorithm>
@@ -22,7 +24,7 @@ namespace {
 
 constexpr int64_t kRows = 48;  // rows of x per task
 
-// Panel p of w (Ci, Co) -> (Ci, 64): columns [64 p, 64 p + 64), zero-padded.
+// Panel p of w (Ci, Co) -> (Ci, kPanel): columns [kPanel p, kPanel (p + 1)), zero-padded.
 void PackColumns(const float* w, int64_t ci, int64_t co, int64_t p, float* dst) {
   const int64_t j0 = p * kPanel, n = std::min(kPanel, co - j0);
   for (int64_t c = 0; c < ci; ++c) {

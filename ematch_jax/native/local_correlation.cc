@@ -1,5 +1,5 @@
 // The refinement's local correlation with the integer neighbours of each pixel's estimate, on x86-64 CPUs
-// with AVX-512, for XLA's typed FFI. Forward:
+// (AVX-512 or AVX2, simd.h), for XLA's typed FFI. Forward:
 //
 //   corr[p, a, b] = f0[p, :] . f1[base[p] + b * wp + a, :]        (p < P, a, b < n)
 //
@@ -15,51 +15,52 @@
 //
 // Work: pixels in chunks of 64 claimed from an atomic counter by the calling thread and up to
 // (threads - 1) tasks on XLA's thread pool. A window (n rows of n * C floats) stays in L1/L2, and the
-// windows of neighbouring pixels overlap. Each dot product is one AVX-512 accumulator per tap, reduced
+// windows of neighbouring pixels overlap. Each dot product is one vector accumulator per tap, reduced
 // at the end; the same inputs give the same bits on any number of threads. The backward pass scatters
 // into df1: pixels are cut into at most kParts fixed contiguous parts, each adding into its own copy of
 // df1 in pixel order, and the copies are added in order at the end (deterministic too).
-#include <immintrin.h>
-
 #include <algorithm>
 #include <cstdint>
 #include <memory>
+#include <type_traits>
 
 #include "parallel.h"
+#include "simd.h"
 #include "xla/ffi/api/ffi.h"
 
 namespace ffi = xla::ffi;
-using ematch_native::ParallelFor;
+using namespace ematch_native;  // NOLINT: ParallelFor and the vectors
 
 namespace {
 
 constexpr int64_t kChunk = 64;
 constexpr int64_t kParts = 4;
-constexpr int kMaxVectors = 16;  // C <= 256
+constexpr int64_t kMaxChannels = 256;
+constexpr int kMaxVectors = kMaxChannels / kLanes;
 
 struct Shape {
   int64_t p, c, r, n, wp;
 };
 
 template <int NV>
-inline void LoadRow(const float* src, __mmask16 last, __m512* v) {
-  for (int k = 0; k < NV - 1; ++k) v[k] = _mm512_loadu_ps(src + 16 * k);
-  v[NV - 1] = _mm512_maskz_loadu_ps(last, src + 16 * (NV - 1));
+inline void LoadRow(const float* src, Tail last, Vec* v) {
+  for (int k = 0; k < NV - 1; ++k) v[k] = Load(src + kLanes * k);
+  v[NV - 1] = LoadTail(last, src + kLanes * (NV - 1));
 }
 
 template <int NV>
-inline float Dot(const __m512* q, const float* t, __mmask16 last) {
-  __m512 s = _mm512_mul_ps(q[0], NV == 1 ? _mm512_maskz_loadu_ps(last, t) : _mm512_loadu_ps(t));
-  for (int k = 1; k < NV - 1; ++k) s = _mm512_fmadd_ps(q[k], _mm512_loadu_ps(t + 16 * k), s);
-  if (NV > 1) s = _mm512_fmadd_ps(q[NV - 1], _mm512_maskz_loadu_ps(last, t + 16 * (NV - 1)), s);
-  return _mm512_reduce_add_ps(s);
+inline float Dot(const Vec* q, const float* t, Tail last) {
+  Vec s = Mul(q[0], NV == 1 ? LoadTail(last, t) : Load(t));
+  for (int k = 1; k < NV - 1; ++k) s = Fma(q[k], Load(t + kLanes * k), s);
+  if (NV > 1) s = Fma(q[NV - 1], LoadTail(last, t + kLanes * (NV - 1)), s);
+  return ReduceAdd(s);
 }
 
 template <int NV>
 void ForwardPixels(const Shape& s, const float* f0, const float* f1, const int32_t* base, float* out, int64_t p0,
-                   int64_t p1, __mmask16 last) {
+                   int64_t p1, Tail last) {
   for (int64_t p = p0; p < p1; ++p) {
-    __m512 q[NV];
+    Vec q[NV];
     LoadRow<NV>(f0 + p * s.c, last, q);
     const float* window = f1 + static_cast<int64_t>(base[p]) * s.c;
     float* o = out + p * s.n * s.n;
@@ -72,44 +73,46 @@ void ForwardPixels(const Shape& s, const float* f0, const float* f1, const int32
 
 template <int NV>
 void BackwardPixels(const Shape& s, const float* g, const float* f0, const float* f1, const int32_t* base,
-                    float* df0, float* df1, int64_t p0, int64_t p1, __mmask16 last) {
+                    float* df0, float* df1, int64_t p0, int64_t p1, Tail last) {
   for (int64_t p = p0; p < p1; ++p) {
-    __m512 q[NV], d[NV];
+    Vec q[NV], d[NV];
     LoadRow<NV>(f0 + p * s.c, last, q);
-    for (int k = 0; k < NV; ++k) d[k] = _mm512_setzero_ps();
+    for (int k = 0; k < NV; ++k) d[k] = Zero();
     const int64_t corner = static_cast<int64_t>(base[p]) * s.c;
     const float* gp = g + p * s.n * s.n;
     for (int64_t b = 0; b < s.n; ++b) {
       for (int64_t a = 0; a < s.n; ++a) {
         const int64_t at = corner + (b * s.wp + a) * s.c;
-        const __m512 w = _mm512_set1_ps(gp[a * s.n + b]);
+        const Vec w = Set1(gp[a * s.n + b]);
         const float* t = f1 + at;
         float* dt = df1 + at;
         for (int k = 0; k < NV - 1; ++k) {
-          d[k] = _mm512_fmadd_ps(w, _mm512_loadu_ps(t + 16 * k), d[k]);
-          _mm512_storeu_ps(dt + 16 * k, _mm512_fmadd_ps(w, q[k], _mm512_loadu_ps(dt + 16 * k)));
+          d[k] = Fma(w, Load(t + kLanes * k), d[k]);
+          Store(dt + kLanes * k, Fma(w, q[k], Load(dt + kLanes * k)));
         }
         const int k = NV - 1;
-        d[k] = _mm512_fmadd_ps(w, _mm512_maskz_loadu_ps(last, t + 16 * k), d[k]);
-        _mm512_mask_storeu_ps(dt + 16 * k, last, _mm512_fmadd_ps(w, q[k], _mm512_maskz_loadu_ps(last, dt + 16 * k)));
+        d[k] = Fma(w, LoadTail(last, t + kLanes * k), d[k]);
+        StoreTail(last, dt + kLanes * k, Fma(w, q[k], LoadTail(last, dt + kLanes * k)));
       }
     }
     float* o = df0 + p * s.c;
-    for (int k = 0; k < NV - 1; ++k) _mm512_storeu_ps(o + 16 * k, d[k]);
-    _mm512_mask_storeu_ps(o + 16 * (NV - 1), last, d[NV - 1]);
+    for (int k = 0; k < NV - 1; ++k) Store(o + kLanes * k, d[k]);
+    StoreTail(last, o + kLanes * (NV - 1), d[NV - 1]);
   }
 }
 
-// The cases NV = 1..kMaxVectors of a switch on ceil(C / 16), each calling CALL(NV).
-#define EMATCH_VECTOR_CASES(CALL)                                                                       \
-  case 1: CALL(1); break;   case 2: CALL(2); break;   case 3: CALL(3); break;   case 4: CALL(4); break;   \
-  case 5: CALL(5); break;   case 6: CALL(6); break;   case 7: CALL(7); break;   case 8: CALL(8); break;   \
-  case 9: CALL(9); break;   case 10: CALL(10); break; case 11: CALL(11); break; case 12: CALL(12); break; \
-  case 13: CALL(13); break; case 14: CALL(14); break; case 15: CALL(15); break; case 16: CALL(16); break;
+// fn(std::integral_constant<int, nv>{}) for the run-time vector count nv in [NV, kMaxVectors].
+template <int NV = 1, typename Fn>
+void WithVectors(int64_t nv, Fn&& fn) {
+  if constexpr (NV < kMaxVectors) {
+    if (nv > NV) return WithVectors<NV + 1>(nv, fn);
+  }
+  fn(std::integral_constant<int, NV>{});
+}
 
 // Shapes and the windows' bounds; an error names what is wrong.
 ffi::Error Check(const Shape& s, const int32_t* base, int64_t base_size, int64_t f1_rank, int64_t out_n2) {
-  if (s.c < 1 || s.c > 16 * kMaxVectors)
+  if (s.c < 1 || s.c > kMaxChannels)
     return ffi::Error::InvalidArgument("local_correlation: need 1 <= C <= 256 channels");
   if (f1_rank != 2 || base_size != s.p || s.n < 1 || out_n2 != s.n || s.wp < s.n)
     return ffi::Error::InvalidArgument("local_correlation: f0 (P, C), f1 (R, C), base (P,) and (P, n, n) do not agree");
@@ -131,12 +134,10 @@ ffi::Error Forward(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> f0, ffi::Buffer<f
   const float* x1 = f1.typed_data();
   const int32_t* bp = base.typed_data();
   float* o = out->typed_data();
-  const __mmask16 last = static_cast<__mmask16>((1u << (s.c - 16 * ((s.c + 15) / 16 - 1))) - 1u);
+  const Tail last = LastTail(s.c);
   ParallelFor(pool, (s.p + kChunk - 1) / kChunk, threads, [&](int64_t k) {
     const int64_t p0 = k * kChunk, p1 = std::min(s.p, p0 + kChunk);
-#define EMATCH_FORWARD(NV) ForwardPixels<NV>(s, x0, x1, bp, o, p0, p1, last)
-    switch ((s.c + 15) / 16) { EMATCH_VECTOR_CASES(EMATCH_FORWARD) }
-#undef EMATCH_FORWARD
+    WithVectors(VectorsOf(s.c), [&](auto nv) { ForwardPixels<decltype(nv)::value>(s, x0, x1, bp, o, p0, p1, last); });
   });
   return ffi::Error::Success();
 }
@@ -156,7 +157,7 @@ ffi::Error Backward(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> g, ffi::Buffer<f
   const int32_t* bp = base.typed_data();
   float* o0 = df0->typed_data();
   float* o1 = df1->typed_data();
-  const __mmask16 last = static_cast<__mmask16>((1u << (s.c - 16 * ((s.c + 15) / 16 - 1))) - 1u);
+  const Tail last = LastTail(s.c);
   const int64_t size = s.r * s.c;
   const int64_t parts = std::max<int64_t>(1, std::min(kParts, (s.p + kChunk - 1) / kChunk));
   std::unique_ptr<float[]> partial(new float[(parts - 1) * size]);
@@ -164,9 +165,8 @@ ffi::Error Backward(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> g, ffi::Buffer<f
     float* acc = part == 0 ? o1 : partial.get() + (part - 1) * size;
     std::fill(acc, acc + size, 0.0f);
     const int64_t p0 = part * s.p / parts, p1 = (part + 1) * s.p / parts;
-#define EMATCH_BACKWARD(NV) BackwardPixels<NV>(s, gp, x0, x1, bp, o0, acc, p0, p1, last)
-    switch ((s.c + 15) / 16) { EMATCH_VECTOR_CASES(EMATCH_BACKWARD) }
-#undef EMATCH_BACKWARD
+    WithVectors(VectorsOf(s.c),
+                [&](auto nv) { BackwardPixels<decltype(nv)::value>(s, gp, x0, x1, bp, o0, acc, p0, p1, last); });
   });
   for (int64_t part = 1; part < parts; ++part) {
     const float* src = partial.get() + (part - 1) * size;

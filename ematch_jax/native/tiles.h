@@ -1,27 +1,26 @@
-// The register-tiled float32 products that attention.cc and dense.cc share (x86-64, AVX-512):
+// The register-tiled float32 products that attention.cc and dense.cc share (x86-64, simd.h's vectors):
 //
-//   Scores:   s[r, j] = scale * a[r] . panels[:, j]    a's rows through a row table, b packed in 64-column panels
+//   Scores:   s[r, j] = scale * a[r] . panels[:, j]    a's rows through a row table, b packed in kPanel-column panels
 //   Weighted: o[r, :] (+)= sum_j w[r, j] b[j, :]       w with any row and column strides, b's rows through a table
 //
-// in micro-tiles of 6 rows x 64 columns (24 AVX-512 accumulators) over blocks of kKeys inner or output
-// columns; every output is one fixed sequence of float32 operations.
+// in micro-tiles of 6 rows x kPanel columns (AVX-512: 6 x 64, 24 accumulators of the 32 registers; AVX2:
+// 6 x 16, 12 of 16) over blocks of kKeys inner or output columns; every output is one fixed sequence of
+// float32 operations.
 #pragma once
-
-#include <immintrin.h>
 
 #include <algorithm>
 #include <cstdint>
 #include <vector>
 
+#include "simd.h"
+
 namespace ematch_native {
 
-// Unroll the fixed-count loops over a tile's rows and vectors early, so that the compiler keeps the
-// accumulator arrays in registers (left to itself, GCC 12 keeps them in memory: half the speed).
-#define EMATCH_UNROLL _Pragma("GCC unroll 16")
-
 constexpr int kTileRows = 6;   // rows per micro-tile (queries; rows of x)
-constexpr int kTileVecs = 4;   // 16-float vectors per micro-tile row: 64 columns (keys, channels, outputs)
-constexpr int64_t kPanel = 16 * kTileVecs;  // columns per packed panel
+// vectors per micro-tile row (keys, channels, outputs): the accumulators, one row of b and a broadcast
+// fit the registers
+constexpr int kTileVecs = kRegisters == 32 ? 4 : 2;
+constexpr int64_t kPanel = kLanes * kTileVecs;  // columns per packed panel (64; AVX2 16)
 constexpr int64_t kKeys = 256; // columns (Scores) or inner rows (Weighted) per block
 
 // Feature rows through a row table: row i is base + rows[i] * c.
@@ -35,95 +34,86 @@ struct Rows {
 
 inline int64_t Panels(int64_t m) { return (m + kPanel - 1) / kPanel; }
 
-inline __mmask16 Mask(int64_t n) { return n >= 16 ? static_cast<__mmask16>(0xFFFF) : static_cast<__mmask16>((1u << n) - 1u); }
-
-// s[r * ld + j0 + :16 NV] = scale * a[i0 + r] . panels[:, j0 + :16 NV] for R rows of a (last vector
-// `last`-masked); panels: (ceil(M / 64), C, 64), j0 a multiple of 64.
+// s[r * ld + j0 + :kLanes NV] = scale * a[i0 + r] . panels[:, j0 + :kLanes NV] for R rows of a (last
+// vector `last`-masked); panels: (ceil(M / kPanel), C, kPanel), j0 a multiple of kPanel.
 template <int R, int NV>
 void ScoreTile(Rows a, const float* panels, float scale, float* s, int64_t ld, int64_t i0, int64_t j0,
-               __mmask16 last) {
+               Tail last) {
   const float* ar[R];
   EMATCH_UNROLL for (int r = 0; r < R; ++r) ar[r] = a[i0 + r];
-  __m512 acc[R][NV];
+  Vec acc[R][NV];
   EMATCH_UNROLL for (int r = 0; r < R; ++r)
-    EMATCH_UNROLL for (int v = 0; v < NV; ++v) acc[r][v] = _mm512_setzero_ps();
+    EMATCH_UNROLL for (int v = 0; v < NV; ++v) acc[r][v] = Zero();
   const int64_t n = a.c;
   const float* kp = panels + (j0 / kPanel) * n * kPanel;
   for (int64_t c = 0; c < n; ++c) {
     const float* kr = kp + c * kPanel;
-    __m512 kv[NV];
-    EMATCH_UNROLL for (int v = 0; v < NV - 1; ++v) kv[v] = _mm512_loadu_ps(kr + 16 * v);
-    kv[NV - 1] = _mm512_maskz_loadu_ps(last, kr + 16 * (NV - 1));
+    Vec kv[NV];  // the panel is kPanel wide: every load stays inside it
+    EMATCH_UNROLL for (int v = 0; v < NV; ++v) kv[v] = Load(kr + kLanes * v);
     EMATCH_UNROLL for (int r = 0; r < R; ++r) {
-      const __m512 b = _mm512_set1_ps(ar[r][c]);
-      EMATCH_UNROLL for (int v = 0; v < NV; ++v) acc[r][v] = _mm512_fmadd_ps(b, kv[v], acc[r][v]);
+      const Vec b = Set1(ar[r][c]);
+      EMATCH_UNROLL for (int v = 0; v < NV; ++v) acc[r][v] = Fma(b, kv[v], acc[r][v]);
     }
   }
-  const __m512 sc = _mm512_set1_ps(scale);
+  const Vec sc = Set1(scale);
   EMATCH_UNROLL for (int r = 0; r < R; ++r) {
     float* row = s + r * ld + j0;
-    EMATCH_UNROLL for (int v = 0; v < NV - 1; ++v) _mm512_storeu_ps(row + 16 * v, _mm512_mul_ps(acc[r][v], sc));
-    _mm512_mask_storeu_ps(row + 16 * (NV - 1), last, _mm512_mul_ps(acc[r][NV - 1], sc));
+    EMATCH_UNROLL for (int v = 0; v < NV - 1; ++v) Store(row + kLanes * v, Mul(acc[r][v], sc));
+    StoreTail(last, row + kLanes * (NV - 1), Mul(acc[r][NV - 1], sc));
   }
 }
 
-// o[r * ldo + c0 + :16 NV] (+)= sum_{j in [j0, j1)} w[r * rs + j * cs] b[j][c0 + :16 NV] for R rows.
+// o[r * ldo + c0 + :kLanes NV] (+)= sum_{j in [j0, j1)} w[r * rs + j * cs] b[j][c0 + :kLanes NV] for R rows.
 template <int R, int NV>
 void WeightTile(const float* w, int64_t rs, int64_t cs, Rows b, float* o, int64_t ldo, int64_t j0, int64_t j1,
-                int64_t c0, __mmask16 last, bool first) {
-  __m512 acc[R][NV];
+                int64_t c0, Tail last, bool first) {
+  Vec acc[R][NV];
   EMATCH_UNROLL for (int r = 0; r < R; ++r)
     EMATCH_UNROLL for (int v = 0; v < NV; ++v)
-      acc[r][v] = first ? _mm512_setzero_ps()
-                        : (v < NV - 1 ? _mm512_loadu_ps(o + r * ldo + c0 + 16 * v)
-                                      : _mm512_maskz_loadu_ps(last, o + r * ldo + c0 + 16 * v));
+      acc[r][v] = first ? Zero()
+                        : (v < NV - 1 ? Load(o + r * ldo + c0 + kLanes * v)
+                                      : LoadTail(last, o + r * ldo + c0 + kLanes * v));
   for (int64_t j = j0; j < j1; ++j) {
     const float* br = b[j] + c0;
-    __m512 bv[NV];
-    EMATCH_UNROLL for (int v = 0; v < NV - 1; ++v) bv[v] = _mm512_loadu_ps(br + 16 * v);
-    bv[NV - 1] = _mm512_maskz_loadu_ps(last, br + 16 * (NV - 1));
+    Vec bv[NV];
+    EMATCH_UNROLL for (int v = 0; v < NV - 1; ++v) bv[v] = Load(br + kLanes * v);
+    bv[NV - 1] = LoadTail(last, br + kLanes * (NV - 1));
     const float* wj = w + j * cs;
     EMATCH_UNROLL for (int r = 0; r < R; ++r) {
-      const __m512 x = _mm512_set1_ps(wj[r * rs]);
-      EMATCH_UNROLL for (int v = 0; v < NV; ++v) acc[r][v] = _mm512_fmadd_ps(x, bv[v], acc[r][v]);
+      const Vec x = Set1(wj[r * rs]);
+      EMATCH_UNROLL for (int v = 0; v < NV; ++v) acc[r][v] = Fma(x, bv[v], acc[r][v]);
     }
   }
   EMATCH_UNROLL for (int r = 0; r < R; ++r) {
     float* row = o + r * ldo + c0;
-    EMATCH_UNROLL for (int v = 0; v < NV - 1; ++v) _mm512_storeu_ps(row + 16 * v, acc[r][v]);
-    _mm512_mask_storeu_ps(row + 16 * (NV - 1), last, acc[r][NV - 1]);
+    EMATCH_UNROLL for (int v = 0; v < NV - 1; ++v) Store(row + kLanes * v, acc[r][v]);
+    StoreTail(last, row + kLanes * (NV - 1), acc[r][NV - 1]);
   }
 }
 
 // Dispatch on the run-time rows (1..kTileRows) and vectors (1..kTileVecs) of a tile.
-template <int R>
+template <int R, int NV = kTileVecs>
 void ScoreTileAny(Rows a, const float* panels, float scale, float* s, int64_t ld, int64_t i0, int64_t j0,
                   int64_t rows, int64_t width) {
   if constexpr (R > 1) {
-    if (rows < R) return ScoreTileAny<R - 1>(a, panels, scale, s, ld, i0, j0, rows, width);
+    if (rows < R) return ScoreTileAny<R - 1, NV>(a, panels, scale, s, ld, i0, j0, rows, width);
   }
-  const __mmask16 last = Mask(width - 16 * ((width + 15) / 16 - 1));
-  switch ((width + 15) / 16) {
-    case 1: return ScoreTile<R, 1>(a, panels, scale, s, ld, i0, j0, last);
-    case 2: return ScoreTile<R, 2>(a, panels, scale, s, ld, i0, j0, last);
-    case 3: return ScoreTile<R, 3>(a, panels, scale, s, ld, i0, j0, last);
-    default: return ScoreTile<R, 4>(a, panels, scale, s, ld, i0, j0, last);
+  if constexpr (NV > 1) {
+    if (VectorsOf(width) < NV) return ScoreTileAny<R, NV - 1>(a, panels, scale, s, ld, i0, j0, rows, width);
   }
+  ScoreTile<R, NV>(a, panels, scale, s, ld, i0, j0, LastTail(width));
 }
 
-template <int R>
+template <int R, int NV = kTileVecs>
 void WeightTileAny(const float* w, int64_t rs, int64_t cs, Rows b, float* o, int64_t ldo, int64_t j0, int64_t j1,
                    int64_t c0, int64_t rows, int64_t width, bool first) {
   if constexpr (R > 1) {
-    if (rows < R) return WeightTileAny<R - 1>(w, rs, cs, b, o, ldo, j0, j1, c0, rows, width, first);
+    if (rows < R) return WeightTileAny<R - 1, NV>(w, rs, cs, b, o, ldo, j0, j1, c0, rows, width, first);
   }
-  const __mmask16 last = Mask(width - 16 * ((width + 15) / 16 - 1));
-  switch ((width + 15) / 16) {
-    case 1: return WeightTile<R, 1>(w, rs, cs, b, o, ldo, j0, j1, c0, last, first);
-    case 2: return WeightTile<R, 2>(w, rs, cs, b, o, ldo, j0, j1, c0, last, first);
-    case 3: return WeightTile<R, 3>(w, rs, cs, b, o, ldo, j0, j1, c0, last, first);
-    default: return WeightTile<R, 4>(w, rs, cs, b, o, ldo, j0, j1, c0, last, first);
+  if constexpr (NV > 1) {
+    if (VectorsOf(width) < NV) return WeightTileAny<R, NV - 1>(w, rs, cs, b, o, ldo, j0, j1, c0, rows, width, first);
   }
+  WeightTile<R, NV>(w, rs, cs, b, o, ldo, j0, j1, c0, LastTail(width), first);
 }
 
 // s[r * m + j] = scale * a[i0 + r] . panels[:, j] for r < rows, j < m: key blocks of kKeys, each
@@ -152,7 +142,7 @@ inline void Weighted(const float* w, int64_t rs, int64_t cs, int64_t rows, int64
   }
 }
 
-// Rows x[0 .. m) -> panels of 64 rows, (ceil(m / 64), C, 64), zero-padded.
+// Rows x[0 .. m) -> panels of kPanel rows, (ceil(m / kPanel), C, kPanel), zero-padded.
 inline void Pack(Rows x, int64_t m, float* dst) {
   for (int64_t j0 = 0; j0 < m; j0 += kPanel, dst += x.c * kPanel) {
     const int64_t n = std::min(kPanel, m - j0);
