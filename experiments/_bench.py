@@ -151,3 +151,57 @@ def profile_once(compiled, args, trace_dir: str, top: int = 15, hlo_text: str | 
         "top_ops_s": {k: round(v, 4) for k, v in per_op.most_common(top)},
         "trace": files[-1],
     }
+
+
+def matmul_probe(n: int = 2048, repeats: int = 3):
+    """A callable returning this machine's fp32 matmul FLOP/s at the moment it is called: a jitted
+    ``(n, n) @ (n, n)`` (``2 n^3`` FLOPs), median of ``repeats`` runs (about 0.1 s each at 2048 on 2
+    cores). Compiled and warmed here."""
+    import statistics
+
+    import jax.numpy as jnp
+
+    ka, kb = jax.random.split(jax.random.key(0))
+    a = jax.random.normal(ka, (n, n), jnp.float32)
+    b = jax.random.normal(kb, (n, n), jnp.float32)
+    f = jax.jit(lambda x, y: jnp.dot(x, y, precision=jax.lax.Precision.HIGHEST))
+    f(a, b).block_until_ready()
+
+    def probe() -> float:
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            f(a, b).block_until_ready()
+            times.append(time.perf_counter() - t0)
+        return 2.0 * n ** 3 / statistics.median(times)
+
+    return probe
+
+
+def timed_between_probes(fn, repeats: int, probe) -> dict:
+    """Run ``fn()`` ``repeats`` times with ``probe()`` (a :func:`matmul_probe`) before the first run and
+    after every run. On a shared machine whose speed drifts by tens of percent from minute to minute,
+    the mean of the two probes either side of a run is the matmul speed the run itself had.
+
+    Returns ``times_s`` (per run), ``probes_flops_per_s`` (``repeats + 1`` readings) and
+    ``peak_around_run_flops_per_s`` (per run, the mean of its two neighbouring readings).
+    """
+    probes = [probe()]
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+        probes.append(probe())
+    around = [(probes[i] + probes[i + 1]) / 2 for i in range(repeats)]
+    return {"times_s": times, "probes_flops_per_s": probes, "peak_around_run_flops_per_s": around}
+
+
+def ratio_to_adjacent_peak(flops: float, timed: dict) -> dict:
+    """For :func:`timed_between_probes`' runs of a computation of ``flops``: each run's time over the
+    time ``flops`` takes at the matmul speed probed around that run, and their median (the
+    benchmark's "time over FLOPs / peak" with the peak measured where the run was)."""
+    import statistics
+
+    per_run = [t * p / flops for t, p in zip(timed["times_s"], timed["peak_around_run_flops_per_s"])]
+    return {"per_run": [round(r, 4) for r in per_run], "median": statistics.median(per_run)}

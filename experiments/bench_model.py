@@ -6,9 +6,15 @@ times and take the median; read the FLOPs of the computation from XLA's cost ana
 with the attention's CPU query chunking off: the analysis counts a loop body once, see
 ``_bench.loop_free_flops``; the compiled program's own figure is kept as ``cost_analysis``);
 measure the fp32 matmul FLOP/s of this machine in the same process (a large jitted ``jnp.dot``,
-median); report achieved FLOP/s, the "FLOPs / peak" time and the ratio of the two, the
-compile time, memory (XLA's ``memory_analysis`` of the executable and the process's peak RSS), and
-the share of the machine's CPU time the hypervisor stole during the timed runs (``/proc/stat``).
+median of 3) before the first timed run and after every one (``_bench.timed_between_probes``);
+report achieved FLOP/s, the "FLOPs / peak" time and the ratio of the two, the compile time, memory
+(XLA's ``memory_analysis`` of the executable and the process's peak RSS), and the share of the
+machine's CPU time the hypervisor stole during the timed runs (``/proc/stat``).
+
+The ratio ``time_over_flops_over_peak`` is the median over the runs of each run's time against the
+matmul speed probed either side of it: on a shared machine whose speed drifts by tens of percent
+within minutes, a peak measured once at the start would compare a run with another minute's
+machine. ``time_over_flops_over_start_peak`` is that once-at-the-start figure, kept alongside.
 
     python experiments/bench_model.py                    # full size (480x640), both tasks
     python experiments/bench_model.py --quick            # small smoke run (64x96, 2 repeats)
@@ -59,15 +65,6 @@ def random_params(cfg, seed: int = 0) -> dict:
     return fill(target)
 
 
-def _median_time(fn, repeats: int) -> tuple[float, list[float]]:
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times), times
-
-
 def _cost(compiled) -> dict:
     try:
         ca = compiled.cost_analysis()
@@ -109,21 +106,6 @@ def _lowered(predictor, shape: tuple, task: str, train: bool):
             predictor._params, spec, spec)
 
 
-def matmul_flops_per_s(n: int, repeats: int) -> dict:
-    """fp32 ``(n, n) @ (n, n)`` jitted; 2 n^3 FLOPs per run; median of ``repeats``."""
-    import jax
-    import jax.numpy as jnp
-
-    ka, kb = jax.random.split(jax.random.key(0))
-    a = jax.random.normal(ka, (n, n), jnp.float32)
-    b = jax.random.normal(kb, (n, n), jnp.float32)
-    f = jax.jit(lambda x, y: jnp.dot(x, y, precision=jax.lax.Precision.HIGHEST))
-    f(a, b).block_until_ready()
-    med, times = _median_time(lambda: f(a, b).block_until_ready(), repeats)
-    flops = 2.0 * n ** 3
-    return {"n": n, "median_s": med, "flops_per_s": flops / med, "times_s": [round(t, 4) for t in times]}
-
-
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--height", type=int, default=480)
@@ -162,7 +144,10 @@ def main(argv=None) -> int:
     cfg = predictor.cfg
     setup_s = time.perf_counter() - t0
 
-    peak = matmul_flops_per_s(args.matmul_n, max(3, args.repeats))
+    probe = _bench.matmul_probe(args.matmul_n)  # fp32 (n, n) @ (n, n), median of 3: FLOP/s now
+    start = probe()
+    peak = {"n": args.matmul_n, "median_s": 2.0 * args.matmul_n ** 3 / start, "flops_per_s": start,
+            "note": "probed once here (start) and again before and after every timed run (tasks.*.matmul_*)"}
     stride = cfg.stride
     h = -(-args.height // stride) * stride
     w = -(-args.width // stride) * stride
@@ -186,14 +171,18 @@ def main(argv=None) -> int:
         jax.block_until_ready(compiled(params, jv0, jv1))
         first_s = time.perf_counter() - t0
         j0 = _bench.host_cpu_jiffies()
-        med, times = _median_time(lambda: jax.block_until_ready(compiled(params, jv0, jv1)), args.repeats)
+        runs = _bench.timed_between_probes(lambda: jax.block_until_ready(compiled(params, jv0, jv1)),
+                                           args.repeats, probe)
         steal = _bench.steal_fraction(j0, _bench.host_cpu_jiffies())
+        times = runs["times_s"]
+        med = statistics.median(times)
         cost = _cost(compiled)
         flops = _bench.loop_free_flops(lambda: _lowered(predictor, v0.shape, task, args.train)) or cost.get("flops")
         entry = {
             "median_s": med,
             "times_s": [round(t, 4) for t in times],
             "first_run_s": round(first_s, 4),
+            "matmul_gflops_per_s_around_runs": [round(x / 1e9, 1) for x in runs["peak_around_run_flops_per_s"]],
             "cpu_steal_fraction": steal,  # of the machine's CPU time during the timed runs (hypervisor)
             "compile_s": round(compile_s, 2),
             "cost_analysis": cost,
@@ -204,8 +193,11 @@ def main(argv=None) -> int:
         if flops:
             entry["gflops"] = flops / 1e9
             entry["achieved_flops_per_s"] = flops / med
-            entry["flops_over_peak_s"] = flops / peak["flops_per_s"]
-            entry["time_over_flops_over_peak"] = med / (flops / peak["flops_per_s"])
+            adjacent = _bench.ratio_to_adjacent_peak(flops, runs)
+            entry["flops_over_peak_s"] = flops / statistics.median(runs["peak_around_run_flops_per_s"])
+            entry["time_over_flops_over_peak"] = adjacent["median"]
+            entry["time_over_flops_over_peak_per_run"] = adjacent["per_run"]
+            entry["time_over_flops_over_start_peak"] = med / (flops / peak["flops_per_s"])
         if args.profile:
             entry["profile"] = _bench.profile_once(compiled, (params, jv0, jv1), os.path.join(args.profile, task))
         results[task] = entry
@@ -230,7 +222,8 @@ def main(argv=None) -> int:
             "machine": platform.machine(),
             "host_malloc_kept": _bench.keep_freed_memory(),  # ematch_jax.host_memory
         },
-        "targets": {"issue": "time_over_flops_over_peak <= 1.4 (about 7 s at 480x640 on 2 cores)",
+        "targets": {"issue": "time_over_flops_over_peak <= 1.4 (about 7 s at 480x640 on 2 cores); the peak is "
+                             "probed either side of each timed run",
                     "release_cpu_s_issue": {"flow": 43.6, "disparity": 20.4},
                     "note": "release figures from another machine of this type; measure it here with bench_release.py"},
     }

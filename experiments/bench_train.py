@@ -12,8 +12,11 @@ backward, clipping, AdamW), achieved FLOP/s,
 Per step also: minor page faults, the process's user and system CPU seconds, and the share of the
 machine's CPU time the hypervisor stole (``/proc/stat``), which tells a slow run on a shared machine
 from a slow step.
-The machine's fp32 matmul FLOP/s is measured in the same run (a jitted 2048^2 matmul, median), so
-``flops / peak`` is the step time this machine would need at its matmul speed.
+The machine's fp32 matmul FLOP/s is measured in the same run (a jitted 2048^2 matmul, median of 3),
+at the start and before and after every timed step, so ``flops / peak`` is the step time this
+machine would need at its matmul speed of that minute (``step_over_flops_bound``: the median over
+the steps of each step against the mean of the two probes either side of it; this machine's speed
+drifts by tens of percent within minutes).
 Targets (issue 4): at most half of the release's 17.8 s (flow) / 24.3 s (disparity) per step on the 2-core CPU.
 Those release figures come from another machine of this type; this machine's speed varies a lot from hour
 to hour, so measure the release in the same session (``bench_release.py --mode train``) and compare that.
@@ -33,21 +36,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import _bench  # noqa: E402  (this folder)
 
 RELEASE_SECONDS = {"flow": 17.8, "disparity": 24.3}
-
-
-def matmul_flops(n: int = 2048, repeats: int = 5) -> float:
-    import jax
-    import jax.numpy as jnp
-
-    a = jnp.asarray(jax.random.normal(jax.random.PRNGKey(0), (n, n), jnp.float32))
-    f = jax.jit(lambda x: x @ x)
-    f(a).block_until_ready()
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        f(a).block_until_ready()
-        times.append(time.perf_counter() - t)
-    return 2.0 * n**3 / statistics.median(times)
 
 
 def _cost(compiled) -> float | None:
@@ -75,7 +63,9 @@ def _memory(compiled) -> dict | None:
 
 
 def bench_task(task: str, preset: str, height: int, width: int, batch: int, repeats: int, overrides: dict,
-               profile_dir: str | None = None) -> dict:
+               profile_dir: str | None = None, probe=None) -> dict:
+    """One task's step: compile, one untimed step, ``repeats`` timed steps with ``probe()`` (a
+    ``_bench.matmul_probe``) before the first and after each, FLOPs, memory and an optional profile."""
     import jax
     import numpy as np
 
@@ -105,8 +95,11 @@ def bench_task(task: str, preset: str, height: int, width: int, batch: int, repe
     t = time.perf_counter()
     compiled = jitted.lower(state, b, None).compile()
     compile_s = time.perf_counter() - t
-    times, faults, sys_s, user_s, steal = [], [], [], [], []
-    for _ in range(repeats + 1):
+    probe = probe or _bench.matmul_probe()
+    times, faults, sys_s, user_s, steal, probes = [], [], [], [], [], []
+    for i in range(repeats + 1):
+        if i > 0 and not probes:
+            probes.append(probe())  # the matmul speed just before the first timed step
         r0, j0 = resource.getrusage(resource.RUSAGE_SELF), _bench.host_cpu_jiffies()
         t = time.perf_counter()
         state, m = compiled(state, b, None)
@@ -117,7 +110,11 @@ def bench_task(task: str, preset: str, height: int, width: int, batch: int, repe
         sys_s.append(round(r1.ru_stime - r0.ru_stime, 3))
         user_s.append(round(r1.ru_utime - r0.ru_utime, 3))
         steal.append(_bench.steal_fraction(j0, j1))
+        if i > 0:
+            probes.append(probe())
     median = statistics.median(times[1:]) if repeats > 0 else times[0]
+    timed = {"times_s": times[1:], "probes_flops_per_s": probes,
+             "peak_around_run_flops_per_s": [(probes[i] + probes[i + 1]) / 2 for i in range(len(probes) - 1)]}
     compiled_flops = _cost(compiled)
     # a new function, so that the FLOP count's program is traced afresh under loop_free_flops' settings
     fresh, _ = jit_train_step(lambda *a: step(*a), mesh, state)
@@ -131,7 +128,7 @@ def bench_task(task: str, preset: str, height: int, width: int, batch: int, repe
             return metrics
 
         profile = _bench.profile_once(one_step, (), f"{profile_dir}/{task}", hlo_text=compiled.as_text())
-    return {
+    result = {
         "task": task,
         "parameters": int(sum(x.size for x in jax.tree.leaves(params))),
         "compile_s": compile_s,
@@ -148,7 +145,14 @@ def bench_task(task: str, preset: str, height: int, width: int, batch: int, repe
         "loss": float(m[f"{task}/loss"]),
         "profile": profile,
         "release_step_s_issue": RELEASE_SECONDS[task] if preset == "paper" and (height, width, batch) == (288, 384, 1) else None,
+        "matmul_gflops_per_s_around_steps": [round(x / 1e9, 1) for x in timed["peak_around_run_flops_per_s"]],
     }
+    if flops and repeats > 0:
+        adjacent = _bench.ratio_to_adjacent_peak(flops, timed)
+        result["flops_over_peak_s"] = flops / statistics.median(timed["peak_around_run_flops_per_s"])
+        result["step_over_flops_bound"] = adjacent["median"]  # each step against the speed probed around it
+        result["step_over_flops_bound_per_step"] = adjacent["per_run"]
+    return result
 
 
 def main(argv=None) -> int:
@@ -175,7 +179,8 @@ def main(argv=None) -> int:
         overrides[k.removeprefix("model.")] = parse_value(v)
     import jax
 
-    peak = matmul_flops()
+    probe = _bench.matmul_probe()  # fp32 2048^2 @ 2048^2, median of 3: the machine's FLOP/s now
+    peak = probe()
     out = {
         "benchmark": "train_step",
         "device": str(jax.devices()[0]),
@@ -185,14 +190,14 @@ def main(argv=None) -> int:
         "input": [args.batch, args.height, args.width],
         "overrides": overrides,
         "host_malloc_kept": _bench.keep_freed_memory(),  # ematch_jax.host_memory
-        "matmul_fp32_flops_per_s": peak,
+        "matmul_fp32_flops_per_s": peak,  # at the start; each task also probes around every timed step
         "tasks": {},
     }
     for task in args.tasks.split(","):
-        r = bench_task(task, args.preset, args.height, args.width, args.batch, args.repeats, overrides, args.profile)
+        r = bench_task(task, args.preset, args.height, args.width, args.batch, args.repeats, overrides, args.profile,
+                       probe)
         if r["flops"]:
-            r["flops_over_peak_s"] = r["flops"] / peak
-            r["step_over_flops_bound"] = r["step_s_median"] / r["flops_over_peak_s"]
+            r["step_over_flops_bound_start_peak"] = r["step_s_median"] / (r["flops"] / peak)
         if r["release_step_s_issue"]:  # the issue's figures, measured on another machine of this type
             r["speedup_vs_release_issue"] = r["release_step_s_issue"] / r["step_s_median"]
             r["target_met_vs_issue_figures"] = r["step_s_median"] <= 0.5 * r["release_step_s_issue"]

@@ -263,3 +263,37 @@ def test_bench_dense_quick(capsys):
             assert row["native_input_grad_speedup"] > 0
         else:
             assert out["native_unavailable_reason"]
+
+
+def test_bench_model_quick_probes_the_peak_around_every_run(capsys):
+    """bench_model's smoke run (tiny model): per task the runs, the matmul speed probed around each, and
+    the ratio as the median of the runs' own ratios."""
+    import json
+
+    import bench_model
+
+    assert bench_model.main(["--quick", "--preset", "tiny", "--tasks", "flow"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    e = out["tasks"]["flow"]
+    assert len(e["times_s"]) == 2 and len(e["matmul_gflops_per_s_around_runs"]) == 2
+    assert all(g > 0 for g in e["matmul_gflops_per_s_around_runs"]) and out["matmul_fp32"]["flops_per_s"] > 0
+    per_run = e["time_over_flops_over_peak_per_run"]
+    assert len(per_run) == 2 and e["time_over_flops_over_peak"] == pytest.approx(float(np.median(per_run)), rel=1e-3)
+    for t, g, r in zip(e["times_s"], e["matmul_gflops_per_s_around_runs"], per_run):
+        assert r == pytest.approx(t * g * 1e9 / (e["gflops"] * 1e9), rel=2e-2)  # GFLOP/s rounded to 0.1
+    assert e["time_over_flops_over_start_peak"] > 0
+
+
+def test_bench_train_quick_probes_the_peak_around_every_step(capsys):
+    """bench_train's smoke run: the step times, the matmul speed around each timed step and the ratio."""
+    import json
+
+    import bench_train
+
+    assert bench_train.main(["--quick", "--tasks", "flow"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    e = out["tasks"]["flow"]
+    assert len(e["step_s_all"]) == 2 and len(e["matmul_gflops_per_s_around_steps"]) == 1
+    assert e["step_over_flops_bound"] == pytest.approx(e["step_over_flops_bound_per_step"][0], rel=1e-3)
+    assert e["step_over_flops_bound"] > 0 and e["step_over_flops_bound_start_peak"] > 0
+    assert np.isfinite(e["loss"])
