@@ -284,16 +284,21 @@ def test_bench_model_quick_probes_the_peak_around_every_run(capsys):
     assert e["time_over_flops_over_start_peak"] > 0
 
 
-def test_bench_train_quick_probes_the_peak_around_every_step(capsys):
-    """bench_train's smoke run: the step times, the matmul speed around each timed step and the ratio."""
-    import json
+def test_timed_between_probes_and_adjacent_ratio():
+    """The benchmarks' peak probes: one before the first run and one after each; a run's ratio is its time
+    against the mean of the probes either side, and the headline is the median of the runs' ratios."""
+    import _bench
 
-    import bench_train
+    readings = iter([100.0, 300.0, 200.0, 200.0])  # FLOP/s: a fast spell in the middle
+    clock = {"runs": 0}
 
-    assert bench_train.main(["--quick", "--tasks", "flow"]) == 0
-    out = json.loads(capsys.readouterr().out)
-    e = out["tasks"]["flow"]
-    assert len(e["step_s_all"]) == 2 and len(e["matmul_gflops_per_s_around_steps"]) == 1
-    assert e["step_over_flops_bound"] == pytest.approx(e["step_over_flops_bound_per_step"][0], rel=1e-3)
-    assert e["step_over_flops_bound"] > 0 and e["step_over_flops_bound_start_peak"] > 0
-    assert np.isfinite(e["loss"])
+    def run():
+        clock["runs"] += 1
+
+    timed = _bench.timed_between_probes(run, 3, lambda: next(readings))
+    assert clock["runs"] == 3 and len(timed["times_s"]) == 3
+    assert timed["probes_flops_per_s"] == [100.0, 300.0, 200.0, 200.0]
+    assert timed["peak_around_run_flops_per_s"] == [200.0, 250.0, 200.0]
+    fake = dict(timed, times_s=[2.0, 2.0, 3.0])
+    r = _bench.ratio_to_adjacent_peak(400.0, fake)  # 400 FLOPs: 2 s at 200 FLOP/s is 1x, at 250 1.25x
+    assert r["per_run"] == [1.0, 1.25, 1.5] and r["median"] == 1.25
