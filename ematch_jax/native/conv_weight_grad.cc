@@ -9,11 +9,15 @@
 // gradients at 20-36 GFLOP/s, on one core).
 //
 // Work: the output rows of each image are cut into bands of `rows` rows (0: as many, up to 4, as keep
-// a band's x rows within about 600 KB). For one band, every tap (i, j) and every tile of CT input
-// channels x kLanes*NV output channels keeps its CT*NV vector accumulators in registers while it walks
-// the band's rows and columns (one load of dy per vector, one broadcast of x per input channel, CT*NV
-// fused multiply-adds per output pixel), then adds them to the band's partial sum. The band's x and dy
-// rows stay in L2 across taps and tiles.
+// a band's x rows within about 600 KB). A band's input channels go in blocks whose x rows fill at most
+// half this CPU's L2. Per block, x is repacked into tiles of CT channels, (rows, w, CT) each, and per
+// tile of kLanes*NV output channels dy's columns into (rows, wo, kLanes*NV): unpacked, a tile read one
+// cache line per pixel, at strides of ci and co floats that map every pixel onto the same few L1 sets
+// (3x3 384 -> 256 at 72x96 on a Zen 3, 512 KB L2: 117 -> 92 ms; every shape measured 5-28% faster,
+// the same bits). Then every tap (i, j) and every tile of CT input x kLanes*NV output channels keeps its
+// CT*NV vector accumulators in registers while it walks the band's rows and columns (one load of dy per
+// vector, one broadcast of x per input channel, CT*NV fused multiply-adds per output pixel), then adds
+// them to the band's partial sum. Each dw element is one tile's sum per band, whatever the loop order.
 //
 // Determinism: the bands are grouped into at most kParts contiguous parts; each part sums its bands in
 // order into its own buffer, and the parts are added in order at the end. Which thread runs a part
@@ -24,6 +28,9 @@
 #include <algorithm>
 #include <cstdint>
 #include <memory>
+#include <vector>
+
+#include <unistd.h>
 
 #include "parallel.h"
 #include "simd.h"
@@ -67,9 +74,35 @@ inline void RowTile(const float* __restrict xr, const float* __restrict dr, int6
   for (int k = 0; k < CT * NV; ++k) sums[k] = acc[k];
 }
 
-// One tap and one CT x kLanes*NV tile over the rows [h0, h1) of image n, added into dw.
+// The x rows [hx0, hx0 + rows) of one image and its input channels [c_lo, c_hi), repacked for a tile
+// height ct: channel tile t is a contiguous (rows, w, ct) block (channels past c_hi zero), so that a
+// tile's broadcasts walk memory in order and use every byte of the lines they load.
+struct PackedX {
+  const float* data;
+  int64_t hx0, rows, c_lo, c_hi, ct;
+};
+
+// x's rows and channels of px, image n, into dst (PackedX's layout); rows outside x are left out.
+void PackX(const Geometry& g, const float* x, int64_t n, const PackedX& px, float* dst) {
+  const int64_t tiles = (px.c_hi - px.c_lo + px.ct - 1) / px.ct;
+  for (int64_t r = 0; r < px.rows; ++r) {
+    const int64_t hx = px.hx0 + r;
+    if (hx < 0 || hx >= g.h) continue;
+    for (int64_t col = 0; col < g.w; ++col) {
+      const float* src = x + ((n * g.h + hx) * g.w + col) * g.ci + px.c_lo;
+      for (int64_t t = 0; t < tiles; ++t) {
+        float* d = dst + ((t * px.rows + r) * g.w + col) * px.ct;
+        const int64_t k = std::min(px.ct, px.c_hi - px.c_lo - t * px.ct);
+        std::copy(src + t * px.ct, src + t * px.ct + k, d);
+        std::fill(d + k, d + px.ct, 0.0f);
+      }
+    }
+  }
+}
+
+// One tap and one CT x kLanes*NV tile over the rows [h0, h1) of image n (x packed in px), added into dw.
 template <int NV, int CT>
-void BandTile(const Geometry& g, const float* x, const float* dy, float* dw, int64_t n, int64_t h0,
+void BandTile(const Geometry& g, const PackedX& px, const float* dy, float* dw, int64_t n, int64_t h0,
               int64_t h1, int64_t i, int64_t j, int64_t c0, int64_t o0, Tail last) {
   Vec acc[CT * NV];
   for (int k = 0; k < CT * NV; ++k) acc[k] = Zero();
@@ -81,10 +114,11 @@ void BandTile(const Geometry& g, const float* x, const float* dy, float* dw, int
     for (int64_t ho = h0; ho < h1; ++ho) {
       const int64_t hx = g.sh * ho + i - g.ph;
       if (hx < 0 || hx >= g.h) continue;
-      // the x pixel of output column wo is xr + wo * sw * ci (xr itself may point before the row)
-      const float* xr = x + ((n * g.h + hx) * g.w - lead) * g.ci + c0;
-      const float* dr = dy + (n * g.ho + ho) * g.wo * g.co + o0;
-      RowTile<NV, CT>(xr, dr, wlo, whi, g.sw * g.ci, g.co, last, acc);
+      // the x pixel of output column wo is xr + wo * sw * ct (xr itself may point before the row)
+      const int64_t tile = (c0 - px.c_lo) / px.ct;
+      const float* xr = px.data + ((tile * px.rows + (hx - px.hx0)) * g.w - lead) * px.ct;
+      const float* dr = dy + (ho - h0) * g.wo * kLanes * NV;  // the band's dy columns, packed
+      RowTile<NV, CT>(xr, dr, wlo, whi, g.sw * px.ct, kLanes * NV, last, acc);
     }
   }
   float* out = dw + ((i * g.kw + j) * g.ci + c0) * g.co + o0;
@@ -98,7 +132,7 @@ void BandTile(const Geometry& g, const float* x, const float* dy, float* dw, int
 
 // BandTile with a run-time tile height ct <= CT (the input channels left over at the end).
 template <int NV, int CT>
-void BandTileUpTo(const Geometry& g, const float* x, const float* dy, float* dw, int64_t n, int64_t h0,
+void BandTileUpTo(const Geometry& g, const PackedX& x, const float* dy, float* dw, int64_t n, int64_t h0,
                   int64_t h1, int64_t i, int64_t j, int64_t c0, int64_t o0, Tail last, int64_t ct) {
   if constexpr (CT > 1) {
     if (ct < CT) return BandTileUpTo<NV, CT - 1>(g, x, dy, dw, n, h0, h1, i, j, c0, o0, last, ct);
@@ -118,16 +152,26 @@ constexpr int kWideTileVecs = 2;  // vectors of the tiles of outputs wider than 
 
 template <int NV>
 void BandColumns(const Geometry& g, const float* x, const float* dy, float* dw, int64_t n, int64_t h0,
-                 int64_t h1, int64_t o0, Tail last) {
+                 int64_t h1, int64_t c_lo, int64_t c_hi, int64_t o0, Tail last, PackedX& px) {
   constexpr int CT = TileHeight<NV>();
+  if (px.ct != CT || px.c_lo != c_lo) {  // (re)pack for this tile height
+    px = PackedX{nullptr, g.sh * h0 - g.ph, (h1 - h0 - 1) * g.sh + g.kh, c_lo, c_hi, CT};
+    thread_local std::vector<float> buffer;
+    const int64_t size = (c_hi - c_lo + CT - 1) / CT * CT * px.rows * g.w;
+    if (static_cast<int64_t>(buffer.size()) < size) buffer.resize(size);
+    PackX(g, x, n, px, buffer.data());
+    px.data = buffer.data();
+  }
   for (int64_t i = 0; i < g.kh; ++i)
     for (int64_t j = 0; j < g.kw; ++j)
-      for (int64_t c0 = 0; c0 < g.ci; c0 += CT)
-        BandTileUpTo<NV, CT>(g, x, dy, dw, n, h0, h1, i, j, c0, o0, last, std::min<int64_t>(CT, g.ci - c0));
+      for (int64_t c0 = c_lo; c0 < c_hi; c0 += CT)
+        BandTileUpTo<NV, CT>(g, px, dy, dw, n, h0, h1, i, j, c0, o0, last, std::min<int64_t>(CT, c_hi - c0));
 }
 
-// Every tap and tile of the rows [h0, h1) of image n, added into dw.
-void Band(const Geometry& g, const float* x, const float* dy, float* dw, int64_t n, int64_t h0, int64_t h1) {
+// The input channels [c_lo, c_hi) of Band: every output tile, tap and channel tile.
+void BandBlock(const Geometry& g, const float* x, const float* dy, float* dw, int64_t n, int64_t h0, int64_t h1,
+               int64_t c_lo, int64_t c_hi) {
+  PackedX px{nullptr, 0, 0, -1, 0, 0};
   for (int64_t o0 = 0; o0 < g.co;) {
     const int64_t rest = g.co - o0;
     int nv = static_cast<int>(std::min<int64_t>(kMaxTileVecs, VectorsOf(rest)));
@@ -135,14 +179,48 @@ void Band(const Geometry& g, const float* x, const float* dy, float* dw, int64_t
     if (nv == kMaxTileVecs && rest > kLanes * kMaxTileVecs) nv = kWideTileVecs;
     const int64_t width = std::min<int64_t>(rest, kLanes * nv);
     const Tail last = LastTail(width);
+    // dy's columns [o0, o0 + width) of the band's rows, as (rows, wo, kLanes nv), zero-padded
+    thread_local std::vector<float> dy_buffer;
+    const int64_t stride = kLanes * nv, pixels = (h1 - h0) * g.wo;
+    if (static_cast<int64_t>(dy_buffer.size()) < pixels * stride) dy_buffer.resize(pixels * stride);
+    float* packed = dy_buffer.data();
+    for (int64_t p = 0; p < pixels; ++p) {
+      const float* src = dy + ((n * g.ho + h0) * g.wo + p) * g.co + o0;
+      std::copy(src, src + width, packed + p * stride);
+      std::fill(packed + p * stride + width, packed + (p + 1) * stride, 0.0f);
+    }
     switch (nv) {
-      case 1: BandColumns<1>(g, x, dy, dw, n, h0, h1, o0, last); break;
-      case 2: BandColumns<2>(g, x, dy, dw, n, h0, h1, o0, last); break;
-      case 3: BandColumns<3>(g, x, dy, dw, n, h0, h1, o0, last); break;
-      default: BandColumns<kMaxTileVecs>(g, x, dy, dw, n, h0, h1, o0, last); break;
+      case 1: BandColumns<1>(g, x, packed, dw, n, h0, h1, c_lo, c_hi, o0, last, px); break;
+      case 2: BandColumns<2>(g, x, packed, dw, n, h0, h1, c_lo, c_hi, o0, last, px); break;
+      case 3: BandColumns<3>(g, x, packed, dw, n, h0, h1, c_lo, c_hi, o0, last, px); break;
+      default: BandColumns<kMaxTileVecs>(g, x, packed, dw, n, h0, h1, c_lo, c_hi, o0, last, px); break;
     }
     o0 += width;
   }
+}
+
+// This CPU's L2 cache (per core) in bytes, or 1 MiB where the C library does not say.
+inline int64_t L2Bytes() {
+  static const int64_t bytes = [] {
+    const long v = sysconf(_SC_LEVEL2_CACHE_SIZE);
+    return v > 0 ? static_cast<int64_t>(v) : int64_t{1} << 20;
+  }();
+  return bytes;
+}
+
+// Input channel blocks are a multiple of this: of every tile height (16, 12, 8, 6; AVX2 12, 6, 4).
+constexpr int64_t kChannelQuantum = 48;
+
+// Every tap and tile of the rows [h0, h1) of image n, added into dw: input channels in blocks whose
+// x rows fill at most half the L2 (every output tile then re-reads them from there), and within a
+// block every output tile, tap and channel tile. Each dw element comes from one tile whatever the
+// order, so the blocks do not change the bits.
+void Band(const Geometry& g, const float* x, const float* dy, float* dw, int64_t n, int64_t h0, int64_t h1) {
+  const int64_t x_rows = (h1 - h0 - 1) * g.sh + g.kh;
+  const int64_t channel_bytes = std::max<int64_t>(x_rows * g.w * 4, 1);
+  const int64_t block = std::max(kChannelQuantum, L2Bytes() / 2 / channel_bytes / kChannelQuantum * kChannelQuantum);
+  for (int64_t c_lo = 0; c_lo < g.ci; c_lo += block)
+    BandBlock(g, x, dy, dw, n, h0, h1, c_lo, std::min(g.ci, c_lo + block));
 }
 
 ffi::Error WeightGrad(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> dy,
