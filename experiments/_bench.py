@@ -193,8 +193,12 @@ def timed_between_probes(fn, repeats: int, probe) -> dict:
         fn()
         times.append(time.perf_counter() - t0)
         probes.append(probe())
-    around = [(probes[i] + probes[i + 1]) / 2 for i in range(repeats)]
-    return {"times_s": times, "probes_flops_per_s": probes, "peak_around_run_flops_per_s": around}
+    return {"times_s": times, "probes_flops_per_s": probes, "peak_around_run_flops_per_s": peaks_around(probes)}
+
+
+def peaks_around(probes: list) -> list:
+    """For probes taken before a first run and after each run: per run, the mean of its two neighbours."""
+    return [(probes[i] + probes[i + 1]) / 2 for i in range(len(probes) - 1)]
 
 
 def ratio_to_adjacent_peak(flops: float, timed: dict) -> dict:

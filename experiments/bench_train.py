@@ -114,7 +114,7 @@ def bench_task(task: str, preset: str, height: int, width: int, batch: int, repe
             probes.append(probe())
     median = statistics.median(times[1:]) if repeats > 0 else times[0]
     timed = {"times_s": times[1:], "probes_flops_per_s": probes,
-             "peak_around_run_flops_per_s": [(probes[i] + probes[i + 1]) / 2 for i in range(len(probes) - 1)]}
+             "peak_around_run_flops_per_s": _bench.peaks_around(probes)}
     compiled_flops = _cost(compiled)
     # a new function, so that the FLOP count's program is traced afresh under loop_free_flops' settings
     fresh, _ = jit_train_step(lambda *a: step(*a), mesh, state)
