@@ -1,4 +1,4 @@
-"""Weight gradients of float32 NHWC convolutions on x86-64 CPUs: a small C++ kernel (AVX-512) that XLA
+"""Weight gradients of float32 NHWC convolutions on x86-64 CPUs: a small C++ kernel (AVX-512 or AVX2) that XLA
 calls through its typed FFI (``jax.ffi``), compiled on first use (:mod:`ematch_jax.native`).
 
 Why: XLA:CPU's own weight-gradient convolution is slow (one core, 20-40 GFLOP/s at the paper model's

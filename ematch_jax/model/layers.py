@@ -192,7 +192,7 @@ def conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=None, r
     CPU for NHWC convolutions with explicit padding. Same forward values; everything else goes to lax.
 
     - float32 with symmetric padding, where :func:`ematch_jax.model.conv_weight_grad_cpu.available`
-      (x86-64 with AVX-512): the native kernel, any kernel size and stride (3x3 64 -> 32 at 2x144x192:
+      (x86-64 with AVX-512 or AVX2 + FMA): the native kernel, any kernel size and stride (3x3 64 -> 32 at 2x144x192:
       69 -> 10.9 ms; 384 -> 256 at 72x96: 94 ms with the per-tap GEMMs -> 69 ms; the 1x1 convolutions
       too: the paper model's flow train step 7.17 -> 6.86 s);
     - otherwise, stride 1 with 'same' padding and odd kernels larger than 1x1 where
