@@ -61,7 +61,7 @@ def test_each_set_has_its_own_library():
 
 # The kernels of one build against XLA's programs, in a fresh process (the library is loaded once per
 # process): attention forward and gradients (global and shifted windows), the dense kernel both ways,
-# the local correlation and its gradients, and a convolution's weight gradient.
+# the local correlation and its gradients, a convolution's weight gradient and a Winograd convolution.
 _CHECK = r"""
 import numpy as np, jax, jax.numpy as jnp, sys
 from ematch_jax import native
@@ -103,6 +103,11 @@ conv = lambda w: jax.lax.conv_general_dilated(xc, w, (2, 2), ((1, 1), (1, 1)),
                                               dimension_numbers=("NHWC", "HWIO", "NHWC"))
 dy = f(*conv(wc).shape)
 close(conv_weight_grad(xc, dy, (3, 3), (2, 2), ((1, 1), (1, 1))), jax.vjp(conv, wc)[1](dy)[0], 1e-3)
+from ematch_jax import winograd
+xw, ww = f(2, 6, 8, 19), f(3, 3, 19, 11)
+same = lambda x, w: jax.lax.conv_general_dilated(x, w, (1, 1), ((1, 1), (1, 1)),
+                                                 dimension_numbers=("NHWC", "HWIO", "NHWC"))
+close(winograd.conv3x3(xw, ww), same(xw, ww), 1e-4)
 print("ok", native.loaded_instruction_set())
 """
 

@@ -94,6 +94,22 @@ def test_parity_float32(official, parity_npz, task, a, b, key):
     _check(out, parity_npz, key, task, "", TOL_F32)
 
 
+@pytest.mark.parametrize("task,a,b,key", CASES, ids=[c[0] for c in CASES])
+def test_parity_float32_winograd_everywhere(official, parity_npz, task, a, b, key, monkeypatch):
+    """Every 3x3 stride-1 convolution (forward, input and kernel gradients) by Winograd F(2x2, 3x3), as the
+    paper-size shapes run them, not only the large ones: the release's outputs to the same tolerance."""
+    from conftest import need_native_kernels
+
+    from ematch_jax import winograd
+
+    need_native_kernels()
+    for name in ("MIN_PIXELS", "MIN_CHANNELS", "MIN_CHANNELS_WEIGHT_GRAD"):
+        monkeypatch.setattr(winograd, name, 0)
+    _, cfg, params = official
+    out = _run(cfg.replace(precision="highest"), params, parity_npz, a, b, task, x64=False)
+    _check(out, parity_npz, key, task, "", TOL_F32)
+
+
 @pytest.mark.fullsize
 @pytest.mark.parametrize("task,a,b,key", CASES, ids=[c[0] for c in CASES])
 def test_parity_float64(official, parity_npz, task, a, b, key):

@@ -13,6 +13,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
+from ematch_jax import winograd
+
 from . import conv_weight_grad_cpu
 
 
@@ -186,12 +188,24 @@ def _conv_native_bwd(strides, padding, precision, res, g):
 _conv_native_grad.defvjp(_conv_native_fwd, _conv_native_bwd)
 
 
+#: Whether float32 3x3 stride-1 'same' convolutions on CPU run by Winograd's F(2x2, 3x3) where
+#: :func:`ematch_jax.winograd.pays` (with the native kernels available).
+WINOGRAD = True
+
+
 def conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=None, rhs_dilation=None,
                          dimension_numbers=None, feature_group_count=1, precision=None, **kwargs):
     """``lax.conv_general_dilated`` (the signature ``nnx.Conv`` calls) with faster weight gradients on
-    CPU for NHWC convolutions with explicit padding. Same forward values; everything else goes to lax.
+    CPU for NHWC convolutions with explicit padding, and float32 3x3 stride-1 'same' convolutions by
+    Winograd's F(2x2, 3x3) where :func:`ematch_jax.winograd.pays` (and :data:`WINOGRAD`): their values
+    equal the direct convolution's to rounding (as close to the exact sums), the others' are XLA's own.
+    Everything else goes to lax.
 
-    - float32 with symmetric padding, where :func:`ematch_jax.model.conv_weight_grad_cpu.available`
+    - float32 3x3 stride 1 with padding 1, even H and W, enough pixels and channels
+      (:func:`ematch_jax.winograd.pays`), with the native kernels available: :func:`ematch_jax.winograd.conv3x3`,
+      forward and input gradient (3x3 384 -> 128 at 72x96: 45 -> 34 ms), and its kernel gradient where
+      the channels are many (128 x 128 or more), else the native direct one below;
+    - other float32 convolutions with symmetric padding, where :func:`ematch_jax.model.conv_weight_grad_cpu.available`
       (x86-64 with AVX-512 or AVX2 + FMA): the native kernel, any kernel size and stride (3x3 64 -> 32 at 2x144x192:
       69 -> 10.9 ms; 384 -> 256 at 72x96: 94 ms with the per-tap GEMMs -> 69 ms; the 1x1 convolutions
       too: the paper model's flow train step 7.17 -> 6.86 s);
@@ -213,8 +227,14 @@ def conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=None, r
     strides = tuple(int(s) for s in window_strides)
     taps = (plain and kh * kw > 1 and strides == (1, 1) and kh % 2 == 1 and kw % 2 == 1
             and taps_weight_grad_pays(ci, co) and pads == ((kh // 2, kh // 2), (kw // 2, kw // 2)))
-    if (plain and lhs.dtype == jnp.float32 and rhs.dtype == jnp.float32 and all(a == b for a, b in pads)
-            and conv_weight_grad_cpu.available()):
+    native_f32 = (plain and lhs.dtype == jnp.float32 and rhs.dtype == jnp.float32
+                  and conv_weight_grad_cpu.available())
+    if (native_f32 and WINOGRAD and strides == (1, 1) and pads == ((1, 1), (1, 1))
+            and winograd.supports(lhs.shape, rhs.shape, lhs.dtype)):
+        forward_pays, weight_grad_pays = winograd.pays(lhs.shape, rhs.shape)
+        if forward_pays:
+            return winograd.conv3x3(lhs, rhs, precision, weight_grad_pays)
+    if native_f32 and all(a == b for a, b in pads):
         return _conv_native_grad(lhs, rhs, strides, pads, precision)
     if taps:
         return _conv_same_taps_grad(lhs, rhs, precision)

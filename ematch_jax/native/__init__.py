@@ -56,7 +56,8 @@ from pathlib import Path
 __all__ = ["available", "build_flags", "disabled", "instruction_set", "library_path", "loaded_instruction_set",
            "unavailable_reason", "INSTRUCTION_SETS", "SOURCES", "TARGETS"]
 
-SOURCES = tuple(Path(__file__).with_name(name) for name in ("conv_weight_grad.cc", "local_correlation.cc", "attention.cc", "dense.cc"))
+SOURCES = tuple(Path(__file__).with_name(name) for name in (
+    "conv_weight_grad.cc", "local_correlation.cc", "attention.cc", "dense.cc", "winograd.cc"))
 HEADERS = tuple(Path(__file__).with_name(name) for name in ("parallel.h", "simd.h", "tiles.h"))
 #: FFI target name -> the library's handler symbol
 TARGETS = {
@@ -66,6 +67,7 @@ TARGETS = {
     "ematch_jax_attention_f32": "EmatchAttentionF32",
     "ematch_jax_attention_bwd_f32": "EmatchAttentionBwdF32",
     "ematch_jax_dense_f32": "EmatchDenseF32",
+    "ematch_jax_winograd_input_f32": "EmatchWinogradInputF32",
 }
 FLAGS = ("-O3", "-std=c++17", "-shared", "-fPIC")
 #: instruction set -> (the CPU flags it needs, in /proc/cpuinfo; its compiler flags), best first

@@ -1,0 +1,204 @@
+"""3x3 stride-1 'same' convolutions by Winograd's minimal filtering F(2x2, 3x3) (Lavin and Gray, 2016), for
+float32 NHWC on CPUs with the native kernels.
+
+A direct 3x3 convolution multiplies 36 times per 2 x 2 output tile and channel pair; F(2x2, 3x3) multiplies
+16 times: it transforms each overlapping 4 x 4 input tile ``d`` to ``B^T d B`` and each kernel ``g`` to
+``G g G^T``, multiplies them elementwise, which over the channels is 16 matrix products
+``(tiles, Ci) @ (Ci, Co)``, and transforms each product back with ``A^T m A``. The transforms add and
+subtract only (``B``, ``A``) or halve (``G``), so in float32 the result is as close to the exact
+convolution as the direct one: relative to the output's largest value, 1.5e-6 against the direct
+convolution's 0.9e-6, measured against float64 on the refinement's 384 -> 128 at 72x96.
+
+Why: the refinement's and the upsampler's 3x3 convolutions (128 to 384 channels at 1/4 of 288x384, three
+iterations, forward and both gradients) are about a third of the paper model's train step on CPU.
+XLA:CPU runs the 16 products as one batched matrix product at its matmul speed; the input transform, a
+strided gather that XLA runs at 55-75 ms for (72, 96, 384), is the native kernel
+``ematch_jax/native/winograd.cc`` (2-4 ms). Measured on the 2-core AVX2 machine, float32, medians of 7
+(``python experiments/bench_winograd.py``): see :data:`MEASURED`.
+
+The derivatives are Winograd convolutions too: the input gradient is the same transform of ``dy`` with the
+kernel turned by 180 degrees and its channels swapped, the kernel gradient is ``G^T (V^T dM) G`` with
+``V`` the input's transform and ``dM = A dy A^T`` the output transform's transpose.
+
+Functions: :func:`input_transform` (native), :func:`output_transform`, :func:`output_transform_transpose`,
+:func:`kernel_transform`, :func:`kernel_transform_transpose`, :func:`conv3x3` (with its ``custom_vjp``)
+and :func:`pays` (where the layers use it).
+"""
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ematch_jax import native
+
+__all__ = ["available", "conv3x3", "input_transform", "kernel_transform", "kernel_transform_transpose",
+           "output_transform", "output_transform_transpose", "pays", "supports", "TARGET"]
+
+TARGET = "ematch_jax_winograd_input_f32"
+THREADS = 16  # at most this many threads (the caller's and XLA's pool threads) for the input transform
+
+#: B^T, G and A^T of F(2x2, 3x3)
+BT = np.array([[1, 0, -1, 0], [0, 1, 1, 0], [0, -1, 1, 0], [0, 1, 0, -1]], np.float32)
+G = np.array([[1, 0, 0], [0.5, 0.5, 0.5], [0.5, -0.5, 0.5], [0, 0, 1]], np.float32)
+AT = np.array([[1, 1, 1, 0], [0, 1, -1, -1]], np.float32)
+
+#: Smallest pixel count (N H W) and channel product (Ci Co) where the Winograd forward (and input gradient)
+#: beats XLA's convolution, and the channel product where its kernel gradient beats the native direct
+#: kernel (ematch_jax/native/conv_weight_grad.cc). See MEASURED.
+MIN_PIXELS = 6912
+MIN_CHANNELS = 32 * 32
+MIN_CHANNELS_WEIGHT_GRAD = 128 * 128
+
+#: (N, H, W, Ci, Co): forward XLA / Winograd ms, kernel gradient native direct / Winograd ms; 2-core AVX2
+#: machine, medians of 5 interleaved rounds (``python experiments/bench_winograd.py --rounds 5``, 2026-12-16)
+MEASURED = {
+    (2, 144, 192, 64, 32): ((24.0, 19.1), (25.9, 39.4)),
+    (2, 144, 192, 32, 32): ((12.3, 11.1), (13.9, 22.9)),
+    (2, 144, 192, 48, 24): ((10.4, 8.2), (16.2, 22.1)),
+    (2, 144, 192, 64, 64): ((38.1, 21.4), (27.1, 48.3)),
+    (2, 72, 96, 96, 96): ((18.4, 12.3), (14.8, 16.4)),
+    (1, 72, 96, 384, 256): ((85.1, 58.4), (82.3, 55.4)),
+    (1, 72, 96, 384, 128): ((39.7, 28.0), (40.4, 34.7)),
+    (1, 72, 96, 128, 256): ((26.8, 18.3), (26.9, 22.1)),
+    (1, 72, 96, 128, 64): ((6.9, 6.5), (8.2, 9.7)),
+    (1, 36, 48, 384, 256): ((20.2, 22.6), (26.1, 17.1)),
+}
+
+
+def available() -> bool:
+    """Whether the native input transform can run here (:func:`ematch_jax.native.available`)."""
+    return native.available()
+
+
+def supports(x_shape, w_shape, dtype) -> bool:
+    """Whether :func:`conv3x3` applies: float32, ``x (N, H, W, Ci)`` with H and W even, ``w (3, 3, Ci, Co)``."""
+    return (len(x_shape) == 4 and tuple(w_shape[:2]) == (3, 3) and x_shape[1] % 2 == 0 and x_shape[2] % 2 == 0
+            and jnp.dtype(dtype) == jnp.float32)
+
+
+def pays(x_shape, w_shape) -> tuple[bool, bool]:
+    """``(forward, weight_grad)``: whether the Winograd forward (and input gradient), and the Winograd kernel
+    gradient, are faster than the direct ones for ``x (N, H, W, Ci)``, ``w (3, 3, Ci, Co)`` (:data:`MEASURED`)."""
+    n, h, w, ci = x_shape
+    big = n * h * w >= MIN_PIXELS
+    return big and ci * w_shape[-1] >= MIN_CHANNELS, big and ci * w_shape[-1] >= MIN_CHANNELS_WEIGHT_GRAD
+
+
+def input_transform(x: jax.Array) -> jax.Array:
+    """``B^T d B`` of every 4 x 4 tile ``d`` at stride 2 of ``x`` zero-padded by one pixel.
+
+    Args:
+      x: ``(N, H, W, C)`` float32, H and W even.
+
+    Returns:
+      ``(16, N * H/2 * W/2, C)``: ``[4 p + q, (n H/2 + i) W/2 + j, c] = (B^T d_{n,i,j,c} B)[p, q]`` where
+      ``d_{n,i,j,c}[a, b] = x[n, 2i + a - 1, 2j + b - 1, c]`` (zero outside). Native (:func:`available`).
+    """
+    n, h, w, c = x.shape
+    if not supports(x.shape, (3, 3, c, 1), x.dtype):
+        raise ValueError(f"ematch_jax/winograd.py: input_transform needs float32 (N, H, W, C) with H and W even; "
+                         f"got {x.shape} {x.dtype}")
+    if not available():
+        raise RuntimeError(f"ematch_jax/winograd.py: the native input transform is not available "
+                           f"({native.unavailable_reason()})")
+    call = jax.ffi.ffi_call(TARGET, jax.ShapeDtypeStruct((16, n * (h // 2) * (w // 2), c), jnp.float32),
+                            vmap_method="sequential")
+    return call(x, threads=np.int64(THREADS))
+
+
+def _combine(parts, matrix):
+    """``[sum_p matrix[r, p] parts[p] for r]`` for a matrix of 0, 1 and -1: adds and subtractions only."""
+    out = []
+    for row in np.asarray(matrix):
+        acc = None
+        for coef, part in zip(row, parts):
+            if coef == 0:
+                continue
+            if acc is None:
+                acc = part if coef == 1 else -part
+            else:
+                acc = acc + part if coef == 1 else acc - part
+        out.append(acc)
+    return out
+
+
+def output_transform(m: jax.Array, shape: tuple) -> jax.Array:
+    """``A^T m A`` of every tile: ``m (16, N * H/2 * W/2, Co)`` -> ``y (N, H, W, Co)`` with ``shape = (N, H, W, Co)``.
+
+    ``y[n, 2i + r, 2j + c] = sum_{p,q} AT[r, p] AT[c, q] m[4 p + q, (n H/2 + i) W/2 + j]``.
+    """
+    n, h, w, co = shape
+    m = m.reshape(4, 4, n, h // 2, w // 2, co)
+    rows = _combine([m[p] for p in range(4)], AT)                        # [r] (4 q, n, th, tw, co)
+    y = [_combine([rows[r][q] for q in range(4)], AT) for r in range(2)]  # [r][c] (n, th, tw, co)
+    y = jnp.stack([jnp.stack(y[r], axis=3) for r in range(2)], axis=2)   # (n, th, 2, tw, 2, co)
+    return y.reshape(n, h, w, co)
+
+
+def output_transform_transpose(dy: jax.Array) -> jax.Array:
+    """The transpose of :func:`output_transform`: ``dy (N, H, W, Co)`` -> ``(16, N * H/2 * W/2, Co)``,
+    ``[4 p + q, t] = sum_{r,c} AT[r, p] AT[c, q] dy[n, 2i + r, 2j + c]``."""
+    n, h, w, co = dy.shape
+    e = dy.reshape(n, h // 2, 2, w // 2, 2, co)
+    cols = [_combine([e[:, :, r, :, c] for r in range(2)], AT.T) for c in range(2)]  # [c][p]
+    v = [_combine([cols[c][p] for c in range(2)], AT.T) for p in range(4)]           # [p][q]
+    return jnp.stack([v[p][q] for p in range(4) for q in range(4)]).reshape(16, n * (h // 2) * (w // 2), co)
+
+
+def kernel_transform(w: jax.Array) -> jax.Array:
+    """``G g G^T`` of every kernel: ``w (3, 3, Ci, Co)`` -> ``(16, Ci, Co)``, ``[4 p + q] = sum_{a,b} G[p, a] G[q, b] w[a, b]``."""
+    g = jnp.asarray(G, w.dtype)
+    return jnp.einsum("pa,abio,qb->pqio", g, w, g, precision=jax.lax.Precision.HIGHEST).reshape(16, *w.shape[2:])
+
+
+def kernel_transform_transpose(du: jax.Array) -> jax.Array:
+    """The transpose of :func:`kernel_transform`: ``(16, Ci, Co)`` -> ``(3, 3, Ci, Co)``."""
+    g = jnp.asarray(G, du.dtype)
+    return jnp.einsum("pa,pqio,qb->abio", g, du.reshape(4, 4, *du.shape[1:]), g, precision=jax.lax.Precision.HIGHEST)
+
+
+def _forward(x, w, precision):
+    v = input_transform(x)
+    m = jnp.einsum("ktc,kco->kto", v, kernel_transform(w), precision=precision)
+    return output_transform(m, x.shape[:3] + (w.shape[-1],))
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3))
+def conv3x3(x: jax.Array, w: jax.Array, precision=None, weight_grad: bool = True) -> jax.Array:
+    """``lax.conv_general_dilated(x, w, (1, 1), ((1, 1), (1, 1)), ("NHWC", "HWIO", "NHWC"))`` by F(2x2, 3x3).
+
+    Args:
+      x: ``(N, H, W, Ci)`` float32, H and W even (:func:`supports`).
+      w: ``(3, 3, Ci, Co)`` float32.
+      precision: of the 16 products (``lax.Precision`` or None).
+      weight_grad: whether the kernel gradient is a Winograd product too (else the direct native kernel of
+        :mod:`ematch_jax.model.conv_weight_grad_cpu`; see :func:`pays`).
+
+    Returns:
+      ``(N, H, W, Co)`` float32. Reverse-mode differentiable (``custom_vjp``); needs :func:`available`.
+    """
+    return _forward(x, w, precision)
+
+
+def _conv3x3_fwd(x, w, precision, weight_grad):
+    return _forward(x, w, precision), (x, w)
+
+
+def _conv3x3_bwd(precision, weight_grad, res, dy):
+    x, w = res
+    dy = dy.astype(x.dtype)
+    dx = _forward(dy, jnp.transpose(w[::-1, ::-1], (0, 1, 3, 2)), precision)
+    if weight_grad:
+        du = jnp.einsum("ktc,kto->kco", input_transform(x), output_transform_transpose(dy), precision=precision)
+        dw = kernel_transform_transpose(du)
+    else:
+        from ematch_jax.model import conv_weight_grad_cpu
+
+        dw = conv_weight_grad_cpu.conv_weight_grad(x, dy, (3, 3), (1, 1), ((1, 1), (1, 1)))
+    return dx, dw.astype(w.dtype)
+
+
+conv3x3.defvjp(_conv3x3_fwd, _conv3x3_bwd)
