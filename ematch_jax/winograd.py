@@ -46,25 +46,31 @@ G = np.array([[1, 0, 0], [0.5, 0.5, 0.5], [0.5, -0.5, 0.5], [0, 0, 1]], np.float
 AT = np.array([[1, 1, 1, 0], [0, 1, -1, -1]], np.float32)
 
 #: Smallest pixel count (N H W) and channel product (Ci Co) where the Winograd forward (and input gradient)
-#: beats XLA's convolution, and the channel product where its kernel gradient beats the native direct
-#: kernel (ematch_jax/native/conv_weight_grad.cc). See MEASURED.
+#: beats XLA's convolution, and those where its kernel gradient beats the native direct kernel
+#: (ematch_jax/native/conv_weight_grad.cc). See MEASURED.
 MIN_PIXELS = 6912
 MIN_CHANNELS = 32 * 32
+MIN_PIXELS_WEIGHT_GRAD = 1728
 MIN_CHANNELS_WEIGHT_GRAD = 128 * 128
 
 #: (N, H, W, Ci, Co): forward XLA / Winograd ms, kernel gradient native direct / Winograd ms; 2-core AVX2
-#: machine, medians of 5 interleaved rounds (``python experiments/bench_winograd.py --rounds 5``, 2026-12-16)
+#: machine, medians of 5 interleaved rounds (``python experiments/bench_winograd.py --rounds 5``, 2026-12-17;
+#: an earlier run had 64 -> 24 at 2x144x192 and 128 -> 64 at 1x72x96 the other way round: the noise)
 MEASURED = {
-    (2, 144, 192, 64, 32): ((24.0, 19.1), (25.9, 39.4)),
-    (2, 144, 192, 32, 32): ((12.3, 11.1), (13.9, 22.9)),
-    (2, 144, 192, 48, 24): ((10.4, 8.2), (16.2, 22.1)),
-    (2, 144, 192, 64, 64): ((38.1, 21.4), (27.1, 48.3)),
-    (2, 72, 96, 96, 96): ((18.4, 12.3), (14.8, 16.4)),
-    (1, 72, 96, 384, 256): ((85.1, 58.4), (82.3, 55.4)),
-    (1, 72, 96, 384, 128): ((39.7, 28.0), (40.4, 34.7)),
-    (1, 72, 96, 128, 256): ((26.8, 18.3), (26.9, 22.1)),
-    (1, 72, 96, 128, 64): ((6.9, 6.5), (8.2, 9.7)),
-    (1, 36, 48, 384, 256): ((20.2, 22.6), (26.1, 17.1)),
+    (2, 144, 192, 64, 32): ((18.7, 13.7), (21.9, 29.7)),
+    (2, 144, 192, 48, 48): ((19.5, 13.5), (15.8, 32.6)),
+    (2, 144, 192, 64, 64): ((35.2, 22.5), (37.2, 57.0)),
+    (2, 144, 192, 32, 32): ((13.5, 8.4), (14.6, 22.1)),
+    (2, 144, 192, 64, 24): ((14.6, 16.3), (22.4, 24.0)),
+    (2, 72, 96, 96, 96): ((19.5, 12.5), (15.1, 16.6)),
+    (1, 72, 96, 384, 256): ((100.2, 72.0), (123.6, 65.0)),
+    (1, 72, 96, 384, 128): ((50.5, 31.3), (62.5, 38.9)),
+    (1, 72, 96, 128, 256): ((29.5, 19.3), (29.5, 24.2)),
+    (1, 72, 96, 128, 64): ((7.4, 6.7), (11.7, 9.9)),
+    (1, 36, 48, 384, 256): ((21.5, 20.7), (25.4, 17.8)),
+    (1, 36, 48, 256, 192): ((11.8, 9.3), (15.0, 9.2)),
+    (2, 36, 48, 128, 128): ((10.0, 6.1), (7.9, 7.4)),
+    (1, 36, 48, 128, 64): ((2.9, 2.6), (2.4, 3.8)),
 }
 
 
@@ -83,8 +89,9 @@ def pays(x_shape, w_shape) -> tuple[bool, bool]:
     """``(forward, weight_grad)``: whether the Winograd forward (and input gradient), and the Winograd kernel
     gradient, are faster than the direct ones for ``x (N, H, W, Ci)``, ``w (3, 3, Ci, Co)`` (:data:`MEASURED`)."""
     n, h, w, ci = x_shape
-    big = n * h * w >= MIN_PIXELS
-    return big and ci * w_shape[-1] >= MIN_CHANNELS, big and ci * w_shape[-1] >= MIN_CHANNELS_WEIGHT_GRAD
+    channels, pixels = ci * w_shape[-1], n * h * w
+    return (pixels >= MIN_PIXELS and channels >= MIN_CHANNELS,
+            pixels >= MIN_PIXELS_WEIGHT_GRAD and channels >= MIN_CHANNELS_WEIGHT_GRAD)
 
 
 def input_transform(x: jax.Array) -> jax.Array:
@@ -166,31 +173,41 @@ def _forward(x, w, precision):
     return output_transform(m, x.shape[:3] + (w.shape[-1],))
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3))
-def conv3x3(x: jax.Array, w: jax.Array, precision=None, weight_grad: bool = True) -> jax.Array:
+def _direct(x, w, precision):
+    return jax.lax.conv_general_dilated(x, w, (1, 1), ((1, 1), (1, 1)), dimension_numbers=("NHWC", "HWIO", "NHWC"),
+                                        precision=precision)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4))
+def conv3x3(x: jax.Array, w: jax.Array, precision=None, forward: bool = True, weight_grad: bool = True) -> jax.Array:
     """``lax.conv_general_dilated(x, w, (1, 1), ((1, 1), (1, 1)), ("NHWC", "HWIO", "NHWC"))`` by F(2x2, 3x3).
 
     Args:
       x: ``(N, H, W, Ci)`` float32, H and W even (:func:`supports`).
       w: ``(3, 3, Ci, Co)`` float32.
       precision: of the 16 products (``lax.Precision`` or None).
-      weight_grad: whether the kernel gradient is a Winograd product too (else the direct native kernel of
-        :mod:`ematch_jax.model.conv_weight_grad_cpu`; see :func:`pays`).
+      forward: whether the forward and the input gradient are Winograd convolutions (else XLA's direct
+        ones; see :func:`pays`).
+      weight_grad: whether the kernel gradient is a Winograd product (else the direct native kernel of
+        :mod:`ematch_jax.model.conv_weight_grad_cpu`).
 
     Returns:
       ``(N, H, W, Co)`` float32. Reverse-mode differentiable (``custom_vjp``); needs :func:`available`.
     """
-    return _forward(x, w, precision)
+    return _forward(x, w, precision) if forward else _direct(x, w, precision)
 
 
-def _conv3x3_fwd(x, w, precision, weight_grad):
-    return _forward(x, w, precision), (x, w)
+def _conv3x3_fwd(x, w, precision, forward, weight_grad):
+    return conv3x3(x, w, precision, forward, weight_grad), (x, w)
 
 
-def _conv3x3_bwd(precision, weight_grad, res, dy):
+def _conv3x3_bwd(precision, forward, weight_grad, res, dy):
     x, w = res
     dy = dy.astype(x.dtype)
-    dx = _forward(dy, jnp.transpose(w[::-1, ::-1], (0, 1, 3, 2)), precision)
+    if forward:
+        dx = _forward(dy, jnp.transpose(w[::-1, ::-1], (0, 1, 3, 2)), precision)
+    else:
+        dx = jax.vjp(lambda x_: _direct(x_, w, precision), x)[1](dy)[0]
     if weight_grad:
         du = jnp.einsum("ktc,kto->kco", input_transform(x), output_transform_transpose(dy), precision=precision)
         dw = kernel_transform_transpose(du)

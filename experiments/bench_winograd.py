@@ -32,7 +32,8 @@ SHAPES = [
     (2, 72, 96, 96, 96), (2, 72, 96, 64, 48),
     (1, 72, 96, 384, 256), (1, 72, 96, 384, 128), (1, 72, 96, 256, 192), (1, 72, 96, 256, 126),
     (1, 72, 96, 128, 256), (1, 72, 96, 130, 256), (1, 72, 96, 128, 64),
-    (1, 36, 48, 384, 256), (1, 36, 48, 256, 192),
+    (1, 36, 48, 384, 256), (1, 36, 48, 384, 128), (1, 36, 48, 256, 192), (1, 36, 48, 128, 256),
+    (2, 36, 48, 128, 128), (1, 36, 48, 128, 64),
 ]
 QUICK = [(1, 16, 24, 32, 32)]
 
@@ -107,7 +108,7 @@ def main(argv=None) -> int:
             row[f"{part}_speedup"] = round(row[f"{part}_direct_ms"] / row[f"{part}_winograd_ms"], 2)
         fwd, kgrad = winograd.pays(x.shape, k.shape)
         row["layers_choose"] = {"forward_and_input_grad": "winograd" if fwd else "direct",
-                                "kernel_grad": "winograd" if fwd and kgrad else "direct"}
+                                "kernel_grad": "winograd" if kgrad else "direct"}
         rows.append(row)
         print(json.dumps(row), file=sys.stderr, flush=True)
     out = {"benchmark": "winograd", "jax": jax.__version__, "rounds": rounds,

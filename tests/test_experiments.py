@@ -247,6 +247,25 @@ def test_bench_conv_grad_quick(capsys):
     assert "taps_ms" in out["shapes"][0] and "taps_ms" not in out["shapes"][1]  # stride 1, stride 2
 
 
+def test_bench_winograd_quick(capsys):
+    """The Winograd micro-benchmark times every variant of its smoke shape and says what the layers choose
+    (or says why it cannot run)."""
+    import json
+
+    import bench_winograd
+
+    assert bench_winograd.main(["--quick"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["benchmark"] == "winograd"
+    if "skipped" in out:
+        assert "unavailable" in out["skipped"]
+        return
+    (row,) = out["shapes"]
+    for part in ("forward", "input_grad", "kernel_grad", "layer_vjp"):
+        assert row[f"{part}_direct_ms"] > 0 and row[f"{part}_winograd_ms"] > 0 and row[f"{part}_speedup"] > 0
+    assert row["layers_choose"] == {"forward_and_input_grad": "direct", "kernel_grad": "direct"}  # 16x24: too few pixels
+
+
 def test_bench_dense_quick(capsys):
     """The dense micro-benchmark runs its smoke shapes and reports XLA's and the kernel's times."""
     import json

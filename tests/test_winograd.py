@@ -56,16 +56,17 @@ def test_transforms_and_their_transposes():
                                jnp.vdot(w, winograd.kernel_transform_transpose(u)), rtol=1e-5)
 
 
-@pytest.mark.parametrize("weight_grad", [True, False])
+@pytest.mark.parametrize("forward,weight_grad", [(True, True), (True, False), (False, True)])
 @pytest.mark.parametrize("shape", [(2, 8, 6, 5, 7), (1, 12, 16, 40, 24), (1, 2, 4, 3, 130)])
-def test_conv3x3_values_and_gradients_as_accurate_as_direct(shape, weight_grad):
+def test_conv3x3_values_and_gradients_as_accurate_as_direct(shape, forward, weight_grad):
     """Output, input gradient and kernel gradient against float64: within 3x the direct float32 convolution's
-    error (plus a floor of 1e-6 of the largest value), with either kernel gradient."""
+    error (plus a floor of 1e-6 of the largest value), with the Winograd or the direct forward and kernel
+    gradient."""
     n, h, wd, ci, co = shape
     rng = np.random.default_rng(3)
     x, w = _rand(rng, n, h, wd, ci), _rand(rng, 3, 3, ci, co, scale=1 / np.sqrt(9 * ci))
     dy = _rand(rng, n, h, wd, co)
-    ours_y, ours_vjp = jax.vjp(lambda a, b: winograd.conv3x3(a, b, None, weight_grad), x, w)
+    ours_y, ours_vjp = jax.vjp(lambda a, b: winograd.conv3x3(a, b, None, forward, weight_grad), x, w)
     ours = (ours_y, *ours_vjp(dy))
     direct_y, direct_vjp = jax.vjp(_direct, x, w)
     direct = (direct_y, *direct_vjp(dy))
@@ -104,6 +105,7 @@ def test_layers_choose_winograd_where_it_pays(monkeypatch):
     rng = np.random.default_rng(4)
     big, w = _rand(rng, 1, 96, 96, 48), _rand(rng, 3, 3, 48, 48, scale=0.05)
     assert winograd.pays(big.shape, w.shape) == (True, False)
+    assert winograd.pays((1, 36, 48, 384), (3, 3, 384, 128)) == (False, True)  # the kernel gradient at 1/8
     assert uses_winograd(big, w)
     np.testing.assert_allclose(conv(big, w), _direct(big, w), atol=2e-5)
     assert not uses_winograd(big, w, strides=(2, 2))

@@ -203,8 +203,8 @@ def conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=None, r
 
     - float32 3x3 stride 1 with padding 1, even H and W, enough pixels and channels
       (:func:`ematch_jax.winograd.pays`), with the native kernels available: :func:`ematch_jax.winograd.conv3x3`,
-      forward and input gradient (3x3 384 -> 128 at 72x96: 45 -> 34 ms), and its kernel gradient where
-      the channels are many (128 x 128 or more), else the native direct one below;
+      forward and input gradient (3x3 384 -> 128 at 72x96: 40 -> 28 ms), and its kernel gradient where
+      the channels are many (128 x 128 or more, also at 36x48), else the native direct one below;
     - other float32 convolutions with symmetric padding, where :func:`ematch_jax.model.conv_weight_grad_cpu.available`
       (x86-64 with AVX-512 or AVX2 + FMA): the native kernel, any kernel size and stride (3x3 64 -> 32 at 2x144x192:
       69 -> 10.9 ms; 384 -> 256 at 72x96: 94 ms with the per-tap GEMMs -> 69 ms; the 1x1 convolutions
@@ -232,8 +232,8 @@ def conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=None, r
     if (native_f32 and WINOGRAD and strides == (1, 1) and pads == ((1, 1), (1, 1))
             and winograd.supports(lhs.shape, rhs.shape, lhs.dtype)):
         forward_pays, weight_grad_pays = winograd.pays(lhs.shape, rhs.shape)
-        if forward_pays:
-            return winograd.conv3x3(lhs, rhs, precision, weight_grad_pays)
+        if forward_pays or weight_grad_pays:
+            return winograd.conv3x3(lhs, rhs, precision, forward_pays, weight_grad_pays)
     if native_f32 and all(a == b for a, b in pads):
         return _conv_native_grad(lhs, rhs, strides, pads, precision)
     if taps:

@@ -11,6 +11,8 @@ source                     handler, registered as                           call
 ``attention.cc``           ``EmatchAttentionF32`` and its backward,         :mod:`ematch_jax.model.attention`
                            ``ematch_jax_attention_f32`` (``_bwd``)
 ``dense.cc``               ``EmatchDenseF32``, ``ematch_jax_dense_f32``     :mod:`ematch_jax.model.layers` (input gradients)
+``winograd.cc``            ``EmatchWinogradInputF32``,                      :mod:`ematch_jax.winograd`
+                           ``ematch_jax_winograd_input_f32``
 =========================  ===============================================  ==========================================
 
 ``parallel.h``: the thread-pool loop the kernels share; ``simd.h``: the vector operations they are
