@@ -9,11 +9,11 @@ subtract only (``B``, ``A``) or halve (``G``), so in float32 the result is as cl
 convolution as the direct one: relative to the output's largest value, 1.5e-6 against the direct
 convolution's 0.9e-6, measured against float64 on the refinement's 384 -> 128 at 72x96.
 
-Why: the refinement's and the upsampler's 3x3 convolutions (128 to 384 channels at 1/4 of 288x384, three
-iterations, forward and both gradients) are about a third of the paper model's train step on CPU.
-XLA:CPU runs the 16 products as one batched matrix product at its matmul speed; the input transform, a
-strided gather that XLA runs at 55-75 ms for (72, 96, 384), is the native kernel
-``ematch_jax/native/winograd.cc`` (2-4 ms). Measured on the 2-core AVX2 machine, float32, medians of 7
+Why: the 3x3 convolutions (the TRN's, the refinement's and the upsampler's; forward, input and kernel
+gradients) took about 10.6 of the 18 s of op time in a profile of the paper model's flow train step at
+288x384 on the 2-core CPU. XLA:CPU runs the 16 products as one batched matrix product at its matmul
+speed; the input transform, a strided gather that XLA runs at 55-75 ms for (72, 96, 384), is the native
+kernel ``ematch_jax/native/winograd.cc`` (2-4 ms). Measured on the 2-core AVX2 machine, float32
 (``python experiments/bench_winograd.py``): see :data:`MEASURED`.
 
 The derivatives are Winograd convolutions too: the input gradient is the same transform of ``dy`` with the
@@ -194,11 +194,15 @@ def conv3x3(x: jax.Array, w: jax.Array, precision=None, forward: bool = True, we
     Returns:
       ``(N, H, W, Co)`` float32. Reverse-mode differentiable (``custom_vjp``); needs :func:`available`.
     """
+    return _primal(x, w, precision, forward)
+
+
+def _primal(x, w, precision, forward):
     return _forward(x, w, precision) if forward else _direct(x, w, precision)
 
 
 def _conv3x3_fwd(x, w, precision, forward, weight_grad):
-    return conv3x3(x, w, precision, forward, weight_grad), (x, w)
+    return _primal(x, w, precision, forward), (x, w)
 
 
 def _conv3x3_bwd(precision, forward, weight_grad, res, dy):
@@ -212,7 +216,7 @@ def _conv3x3_bwd(precision, forward, weight_grad, res, dy):
         du = jnp.einsum("ktc,kto->kco", input_transform(x), output_transform_transpose(dy), precision=precision)
         dw = kernel_transform_transpose(du)
     else:
-        from ematch_jax.model import conv_weight_grad_cpu
+        from ematch_jax.model import conv_weight_grad_cpu  # here: ematch_jax.model's layers import this module
 
         dw = conv_weight_grad_cpu.conv_weight_grad(x, dy, (3, 3), (1, 1), ((1, 1), (1, 1)))
     return dx, dw.astype(w.dtype)
