@@ -48,7 +48,7 @@ def main(argv=None) -> int:
     import jax.numpy as jnp
     import numpy as np
 
-    from ematch_jax import winograd
+    from ematch_jax import native, winograd
     from ematch_jax.model import conv_weight_grad_cpu as cw
     from ematch_jax.model import layers
 
@@ -71,14 +71,14 @@ def main(argv=None) -> int:
 
         def layer_vjp(enabled):
             def run(x, k, dy):
-                layers.WINOGRAD = enabled
+                previous, layers.WINOGRAD = layers.WINOGRAD, enabled
                 try:
                     conv = lambda a, b: layers.conv_general_dilated(  # noqa: E731
                         a, b, (1, 1), pad, dimension_numbers=jax.lax.conv_dimension_numbers(a.shape, b.shape, dn))
                     y, vjp = jax.vjp(conv, x, k)
                     return (y, *vjp(dy))
                 finally:
-                    layers.WINOGRAD = True
+                    layers.WINOGRAD = previous
             return jax.jit(run).lower(x, k, dy).compile()
 
         turned = jnp.transpose(k[::-1, ::-1], (0, 1, 3, 2))
@@ -112,15 +112,9 @@ def main(argv=None) -> int:
         rows.append(row)
         print(json.dumps(row), file=sys.stderr, flush=True)
     out = {"benchmark": "winograd", "jax": jax.__version__, "rounds": rounds,
-           "native_instruction_set": _native_isa(), "shapes": rows}
+           "native_instruction_set": native.loaded_instruction_set(), "shapes": rows}
     print(json.dumps(out, indent=2))
     return 0
-
-
-def _native_isa():
-    from ematch_jax import native
-
-    return native.loaded_instruction_set()
 
 
 if __name__ == "__main__":
