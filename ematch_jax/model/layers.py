@@ -203,7 +203,7 @@ def conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=None, r
 
     - float32 3x3 stride 1 with padding 1, even H and W, enough pixels and channels
       (:func:`ematch_jax.winograd.pays`), with the native kernels available: :func:`ematch_jax.winograd.conv3x3`,
-      forward and input gradient (3x3 384 -> 128 at 72x96: 40 -> 28 ms), and its kernel gradient where
+      forward and input gradient (3x3 384 -> 128 at 72x96: 50 -> 31 ms), and its kernel gradient where
       the channels are many (128 x 128 or more, also at 36x48), else the native direct one below;
     - other float32 convolutions with symmetric padding, where :func:`ematch_jax.model.conv_weight_grad_cpu.available`
       (x86-64 with AVX-512 or AVX2 + FMA): the native kernel, any kernel size and stride (3x3 64 -> 32 at 2x144x192:
