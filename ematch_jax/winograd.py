@@ -38,6 +38,8 @@ __all__ = ["available", "conv3x3", "input_transform", "kernel_transform", "kerne
            "output_transform", "output_transform_transpose", "pays", "supports", "TARGET"]
 
 TARGET = "ematch_jax_winograd_input_f32"
+#: the kernel gradient's 16 products ``V^T dM`` with the native ``matmul_tn`` (else XLA's batched dot)
+NATIVE_WEIGHT_PRODUCT = True
 THREADS = 16  # at most this many threads (the caller's and XLA's pool threads) for the input transform
 
 #: B^T, G and A^T of F(2x2, 3x3)
@@ -212,12 +214,16 @@ def _conv3x3_bwd(precision, forward, weight_grad, res, dy):
         dx = _forward(dy, jnp.transpose(w[::-1, ::-1], (0, 1, 3, 2)), precision)
     else:
         dx = jax.vjp(lambda x_: _direct(x_, w, precision), x)[1](dy)[0]
+    from ematch_jax.model import conv_weight_grad_cpu  # here: ematch_jax.model's layers import this module
+
     if weight_grad:
-        du = jnp.einsum("ktc,kto->kco", input_transform(x), output_transform_transpose(dy), precision=precision)
+        v, dm = input_transform(x), output_transform_transpose(dy)
+        if NATIVE_WEIGHT_PRODUCT:
+            du = conv_weight_grad_cpu.matmul_tn(v, dm)
+        else:
+            du = jnp.einsum("ktc,kto->kco", v, dm, precision=precision)
         dw = kernel_transform_transpose(du)
     else:
-        from ematch_jax.model import conv_weight_grad_cpu  # here: ematch_jax.model's layers import this module
-
         dw = conv_weight_grad_cpu.conv_weight_grad(x, dy, (3, 3), (1, 1), ((1, 1), (1, 1)))
     return dx, dw.astype(w.dtype)
 

@@ -32,9 +32,13 @@ import numpy as np
 
 from ematch_jax.native import available, disabled, library_path, unavailable_reason  # noqa: F401
 
-__all__ = ["available", "conv_weight_grad", "disabled", "library_path", "unavailable_reason", "TARGET"]
+__all__ = ["available", "conv_weight_grad", "disabled", "library_path", "matmul_tn", "unavailable_reason", "TARGET",
+           "MATMUL_TN_TARGET"]
 
 TARGET = "ematch_jax_conv_weight_grad_f32"
+MATMUL_TN_TARGET = "ematch_jax_matmul_tn_f32"
+#: 1x1 stride-1 weight gradients through :func:`matmul_tn` (else the convolution kernel)
+MATMUL_TN_1X1 = True
 ROWS = 0  # output rows per band, 0: the kernel's choice (1-4, so that a band's x rows stay in L2)
 THREADS = 16  # at most this many threads (the caller's and XLA's pool threads) per call
 
@@ -66,6 +70,37 @@ def conv_weight_grad(x, dy, kernel_hw: tuple, strides: tuple, padding: tuple):
                          f"{dy.dtype}, kernel {kernel_hw}, strides {strides}, padding {padding}")
     if not available():
         raise RuntimeError(f"ematch_jax/model/conv_weight_grad_cpu.py: kernel not available ({unavailable_reason()})")
+    if (kh, kw, sh, sw, ph, pw) == (1, 1, 1, 1, 0, 0) and MATMUL_TN_1X1:
+        return matmul_tn(x.reshape(1, -1, ci), dy.reshape(1, -1, co)).reshape(1, 1, ci, co)
     call = jax.ffi.ffi_call(TARGET, jax.ShapeDtypeStruct((kh, kw, ci, co), np.float32), vmap_method="sequential")
     return call(x, dy, sh=np.int64(sh), sw=np.int64(sw), ph=np.int64(ph), pw=np.int64(pw),
                 rows=np.int64(ROWS), threads=np.int64(THREADS))
+
+
+def matmul_tn(a, b):
+    """``c[e] = a[e]^T b[e]`` over a long inner axis: the weight gradients of 1x1 convolutions and dense layers
+    (``a = x`` and ``b = dy`` as ``(1, pixels, C)``) and of Winograd convolutions (``e`` the 16 tile positions).
+
+    Args:
+      a: ``(E, K, M)`` float32.
+      b: ``(E, K, N)`` float32.
+
+    Returns:
+      ``(E, M, N)`` float32, ``c[e, i, j] = sum_k a[e, k, i] b[e, k, j]``. Needs :func:`available`; CPU only.
+
+    Why: XLA:CPU transposes ``a`` for this product and then runs it at 40-60 GFLOP/s where the output is
+    small (Winograd's 16 products of 64 -> 32 over 13824 tiles: 22.5 ms); the convolution kernel's 1x1 case
+    repacks per band of rows. ``ematch_jax/native/matmul_tn.cc`` packs blocks of K as a GEMM does and sums in
+    a fixed order (the same bits on any number of threads).
+    """
+    import jax
+
+    if (a.ndim != 3 or b.ndim != 3 or a.shape[:2] != b.shape[:2] or a.dtype != np.float32
+            or b.dtype != np.float32):
+        raise ValueError(f"ematch_jax/model/conv_weight_grad_cpu.py: matmul_tn needs float32 a (E, K, M) and "
+                         f"b (E, K, N); got a {a.shape} {a.dtype}, b {b.shape} {b.dtype}")
+    if not available():
+        raise RuntimeError(f"ematch_jax/model/conv_weight_grad_cpu.py: kernel not available ({unavailable_reason()})")
+    call = jax.ffi.ffi_call(MATMUL_TN_TARGET, jax.ShapeDtypeStruct((a.shape[0], a.shape[2], b.shape[2]), np.float32),
+                            vmap_method="sequential")
+    return call(a, b, threads=np.int64(THREADS))

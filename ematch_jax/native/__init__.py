@@ -13,11 +13,13 @@ source                     handler, registered as                           call
 ``dense.cc``               ``EmatchDenseF32``, ``ematch_jax_dense_f32``     :mod:`ematch_jax.model.layers` (input gradients)
 ``winograd.cc``            ``EmatchWinogradInputF32``,                      :mod:`ematch_jax.winograd`
                            ``ematch_jax_winograd_input_f32``
+``matmul_tn.cc``           ``EmatchMatmulTnF32``,                           :mod:`ematch_jax.model.conv_weight_grad_cpu`
+                           ``ematch_jax_matmul_tn_f32``                     (1x1 and Winograd weight gradients)
 =========================  ===============================================  ==========================================
 
 ``parallel.h``: the thread-pool loop the kernels share; ``simd.h``: the vector operations they are
-written in, for either instruction set; ``tiles.h``: the register-tiled products of ``attention.cc``
-and ``dense.cc``.
+written in, for either instruction set; ``tiles.h``: the register-tile shape and scratch buffers
+they share, and the products of ``attention.cc`` and ``dense.cc``.
 
 Instruction set: the best of :data:`INSTRUCTION_SETS` that this CPU has (``/proc/cpuinfo``):
 AVX-512F (16 lanes, 32 registers: 6 x 64 tiles) or else AVX2 with FMA (8 lanes, 16 registers: 6 x 16
@@ -59,7 +61,7 @@ __all__ = ["available", "build_flags", "disabled", "instruction_set", "library_p
            "unavailable_reason", "INSTRUCTION_SETS", "SOURCES", "TARGETS"]
 
 SOURCES = tuple(Path(__file__).with_name(name) for name in (
-    "conv_weight_grad.cc", "local_correlation.cc", "attention.cc", "dense.cc", "winograd.cc"))
+    "conv_weight_grad.cc", "local_correlation.cc", "attention.cc", "dense.cc", "winograd.cc", "matmul_tn.cc"))
 HEADERS = tuple(Path(__file__).with_name(name) for name in ("parallel.h", "simd.h", "tiles.h"))
 #: FFI target name -> the library's handler symbol
 TARGETS = {
@@ -70,6 +72,7 @@ TARGETS = {
     "ematch_jax_attention_bwd_f32": "EmatchAttentionBwdF32",
     "ematch_jax_dense_f32": "EmatchDenseF32",
     "ematch_jax_winograd_input_f32": "EmatchWinogradInputF32",
+    "ematch_jax_matmul_tn_f32": "EmatchMatmulTnF32",
 }
 FLAGS = ("-O3", "-std=c++17", "-shared", "-fPIC")
 #: instruction set -> (the CPU flags it needs, in /proc/cpuinfo; its compiler flags), best first

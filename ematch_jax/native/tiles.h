@@ -154,13 +154,16 @@ inline void Pack(Rows x, int64_t m, float* dst) {
   }
 }
 
-// This thread's scratch buffer `slot` (0 to 9; attention.cc uses 0-6, dense.cc 7-9) of at least n floats, kept for the thread's next calls: no
-// allocation (nor, where glibc would mmap it, page faults) per task.
+// This thread's scratch buffer `slot` (0 to 11; attention.cc uses 0-6, dense.cc 7-9, matmul_tn.cc 10-11) of at
+// least n floats, 64-byte aligned (a kPanel-wide row of a packed panel is then whole cache lines), kept for
+// the thread's next calls: no allocation (nor, where glibc would mmap it, page faults) per task.
 inline float* Scratch(int slot, int64_t n) {
-  thread_local std::vector<float> buffers[10];
+  constexpr int64_t kAlign = 16;  // floats
+  thread_local std::vector<float> buffers[12];
   std::vector<float>& b = buffers[slot];
-  if (static_cast<int64_t>(b.size()) < n) b.resize(n);
-  return b.data();
+  if (static_cast<int64_t>(b.size()) < n + kAlign) b.resize(n + kAlign);
+  const uintptr_t p = reinterpret_cast<uintptr_t>(b.data());
+  return b.data() + ((kAlign * 4 - p % (kAlign * 4)) % (kAlign * 4)) / 4;
 }
 
 }  // namespace ematch_native
