@@ -1,4 +1,4 @@
-"""The native CPU weight-gradient kernel (ematch_jax/model/conv_weight_grad.cc) against XLA's own."""
+"""The native CPU weight-gradient kernels (ematch_jax/native/conv_weight_grad.cc, matmul_tn.cc) against XLA's own."""
 import os
 import subprocess
 import sys
@@ -41,9 +41,15 @@ GEOMETRIES = [
 ]
 
 
-@pytest.mark.parametrize("geometry", GEOMETRIES)
-def test_kernel_equals_xla_weight_gradient(geometry):
+# the 1x1 stride-1 geometries once more through the convolution kernel (else they take matmul_tn)
+_CONV_KERNEL_1X1 = [g for g in GEOMETRIES if g[5:8] == ((1, 1), (1, 1), ((0, 0), (0, 0)))]
+
+
+@pytest.mark.parametrize("geometry,matmul_tn_1x1", [(g, True) for g in GEOMETRIES] +
+                         [(g, False) for g in _CONV_KERNEL_1X1])
+def test_kernel_equals_xla_weight_gradient(geometry, matmul_tn_1x1, monkeypatch):
     need_native_kernels()
+    monkeypatch.setattr(cw, "MATMUL_TN_1X1", matmul_tn_1x1)
     n, h, w, ci, co, k, s, p = geometry
     ho = (h + 2 * p[0][0] - k[0]) // s[0] + 1
     wo = (w + 2 * p[1][0] - k[1]) // s[1] + 1
@@ -60,6 +66,34 @@ def test_kernel_equals_xla_weight_gradient(geometry):
     # a fixed summation order: the same bits on every call
     again = jax.jit(lambda x, dy: cw.conv_weight_grad(x, dy, k, s, p))(x, dy)
     np.testing.assert_array_equal(np.asarray(ours), np.asarray(again))
+
+
+@pytest.mark.parametrize("shape", [(1, 100, 7, 5), (2, 5000, 64, 32), (16, 300, 13, 40), (1, 3000, 130, 17),
+                                   (1, 1, 1, 1), (3, 0, 4, 4)])
+def test_matmul_tn_against_float64(shape, monkeypatch):
+    """c[e] = a[e]^T b[e]: row and column tails of the 6 x 16 (AVX-512 6 x 64) tiles, K in one to four parts,
+    batches, K = 0; the same bits on one thread as on all of them."""
+    need_native_kernels()
+    e, k, m, n = shape
+    rng = np.random.default_rng(5)
+    a = jnp.asarray(rng.normal(size=(e, k, m)), jnp.float32)
+    b = jnp.asarray(rng.normal(size=(e, k, n)), jnp.float32)
+    ours = np.asarray(jax.jit(cw.matmul_tn)(a, b))
+    assert ours.shape == (e, m, n) and ours.dtype == np.float32
+    ref = np.einsum("ekm,ekn->emn", np.asarray(a, np.float64), np.asarray(b, np.float64))
+    np.testing.assert_allclose(ours, ref, atol=2e-6 * np.sqrt(max(k, 1)) * 4, rtol=1e-5)
+    monkeypatch.setattr(cw, "THREADS", 1)
+    np.testing.assert_array_equal(np.asarray(jax.jit(cw.matmul_tn)(a, b)), ours)
+
+
+def test_matmul_tn_refuses_bad_operands():
+    need_native_kernels()
+    with pytest.raises(ValueError, match="conv_weight_grad_cpu.py.*matmul_tn.*\\(E, K, M\\)"):
+        cw.matmul_tn(jnp.zeros((1, 8, 4), jnp.float32), jnp.zeros((1, 7, 4), jnp.float32))
+    with pytest.raises(ValueError, match="float32"):
+        cw.matmul_tn(jnp.zeros((1, 8, 4), jnp.float16), jnp.zeros((1, 8, 4), jnp.float16))
+    with pytest.raises(ValueError, match="matmul_tn"):
+        cw.matmul_tn(jnp.zeros((8, 4), jnp.float32), jnp.zeros((8, 4), jnp.float32))
 
 
 def test_kernel_refuses_inconsistent_shapes():
@@ -112,7 +146,8 @@ def test_layers_route_float32_weight_gradients_to_the_kernel():
 
 def test_layers_route_1x1_convolutions_and_dense_layers_to_the_kernel():
     """1x1 convolutions (stride 1 and 2) and ``layers.dot_general`` on NHWC features (what the attention's
-    ``nnx.Linear`` layers call) take the kernel's weight gradient: XLA's forward bits (and, for the
+    ``nnx.Linear`` layers call) take a native weight gradient (stride 1: matmul_tn, stride 2: the
+    convolution kernel): XLA's forward bits (and, for the
     convolutions, input gradient bits; the dense layer's comes from the dense kernel), the weight gradient
     to float tolerance; other operands (not NHWC, float64) go to lax unchanged."""
     need_native_kernels()
@@ -138,16 +173,18 @@ def test_layers_route_1x1_convolutions_and_dense_layers_to_the_kernel():
             np.testing.assert_allclose(gx, rx, atol=1e-5, rtol=1e-5)
             assert layers.DENSE_TARGET in _custom_calls(lambda x, w: jax.grad(lambda x_: jnp.sum(ours(x_, w) ** 2))(x), x, w)
         np.testing.assert_allclose(gw, rw, atol=1e-4, rtol=1e-5)
-        assert cw.TARGET in _custom_calls(lambda x, w: jax.grad(lambda w_: jnp.sum(ours(x, w_) ** 2))(w), x, w)
+        target = cw.TARGET if i == 1 else cw.MATMUL_TN_TARGET
+        assert target in _custom_calls(lambda x, w: jax.grad(lambda w_: jnp.sum(ours(x, w_) ** 2))(w), x, w)
     # a (B, L, C) operand is not NHWC, float64 is not the kernel's: lax's own program
     x3 = x.reshape(2, 70, 24)
     dims3 = (((2,), (0,)), ((), ()))
-    assert cw.TARGET not in _custom_calls(
-        lambda x, w: jax.grad(lambda w_: jnp.sum(layers.dot_general(x, w_, dims3) ** 2))(w), x3, w1[0, 0])
-    with jax.enable_x64(True):
-        x64, w64 = jnp.asarray(x, jnp.float64), jnp.asarray(w1[0, 0], jnp.float64)
-        assert cw.TARGET not in _custom_calls(
-            lambda x, w: jax.grad(lambda w_: jnp.sum(layers.dot_general(x, w_, dims) ** 2))(w), x64, w64)
+    for target in (cw.TARGET, cw.MATMUL_TN_TARGET):
+        assert target not in _custom_calls(
+            lambda x, w: jax.grad(lambda w_: jnp.sum(layers.dot_general(x, w_, dims3) ** 2))(w), x3, w1[0, 0])
+        with jax.enable_x64(True):
+            x64, w64 = jnp.asarray(x, jnp.float64), jnp.asarray(w1[0, 0], jnp.float64)
+            assert target not in _custom_calls(
+                lambda x, w: jax.grad(lambda w_: jnp.sum(layers.dot_general(x, w_, dims) ** 2))(w), x64, w64)
 
 
 def test_disabled_by_environment_falls_back_to_xla():

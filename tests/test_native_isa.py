@@ -61,7 +61,8 @@ def test_each_set_has_its_own_library():
 
 # The kernels of one build against XLA's programs, in a fresh process (the library is loaded once per
 # process): attention forward and gradients (global and shifted windows), the dense kernel both ways,
-# the local correlation and its gradients, a convolution's weight gradient and a Winograd convolution.
+# the local correlation and its gradients, a convolution's weight gradient, a Winograd convolution and
+# matmul_tn (two parts of K, row and column tails).
 _CHECK = r"""
 import numpy as np, jax, jax.numpy as jnp, sys
 from ematch_jax import native
@@ -108,6 +109,9 @@ xw, ww = f(2, 6, 8, 19), f(3, 3, 19, 11)
 same = lambda x, w: jax.lax.conv_general_dilated(x, w, (1, 1), ((1, 1), (1, 1)),
                                                  dimension_numbers=("NHWC", "HWIO", "NHWC"))
 close(winograd.conv3x3(xw, ww), same(xw, ww), 1e-4)
+from ematch_jax.model.conv_weight_grad_cpu import matmul_tn
+at, bt = f(3, 2100, 13), f(3, 2100, 70)
+close(matmul_tn(at, bt), jnp.einsum("ekm,ekn->emn", at, bt, precision="highest"), 2e-3)
 print("ok", native.loaded_instruction_set())
 """
 

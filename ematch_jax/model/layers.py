@@ -204,11 +204,13 @@ def conv_general_dilated(lhs, rhs, window_strides, padding, lhs_dilation=None, r
     - float32 3x3 stride 1 with padding 1, even H and W, enough pixels and channels
       (:func:`ematch_jax.winograd.pays`), with the native kernels available: :func:`ematch_jax.winograd.conv3x3`,
       forward and input gradient (3x3 384 -> 128 at 72x96: 50 -> 31 ms), and its kernel gradient where
-      the channels are many (128 x 128 or more, also at 36x48), else the native direct one below;
+      the channels are many (96 x 96 or more, also at 36x48; its 16 products with the native
+      :func:`ematch_jax.model.conv_weight_grad_cpu.matmul_tn`), else the native direct one below;
     - other float32 convolutions with symmetric padding, where :func:`ematch_jax.model.conv_weight_grad_cpu.available`
       (x86-64 with AVX-512 or AVX2 + FMA): the native kernel, any kernel size and stride (3x3 64 -> 32 at 2x144x192:
       69 -> 10.9 ms; 384 -> 256 at 72x96: 94 ms with the per-tap GEMMs -> 69 ms; the 1x1 convolutions
-      too: the paper model's flow train step 7.17 -> 6.86 s);
+      too: the paper model's flow train step 7.17 -> 6.86 s; those of stride 1 with
+      :func:`ematch_jax.model.conv_weight_grad_cpu.matmul_tn`, see :func:`dot_general`);
     - otherwise, stride 1 with 'same' padding and odd kernels larger than 1x1 where
       :func:`taps_weight_grad_pays`:
       :func:`conv_weight_grad_taps` (3x3 384 -> 128 at 72x96: 129 -> 70 ms; 256 -> 192: 150 -> 66 ms;
@@ -301,9 +303,13 @@ def dot_general(lhs, rhs, dimension_numbers, precision=None, preferred_element_t
     """``lax.dot_general`` (the signature ``nnx.Linear`` calls) which, for a float32 NHWC
     ``lhs (N, H, W, Ci)`` times ``rhs (Ci, Co)`` on CPU, runs its derivatives with the native kernels:
     the input gradient with :func:`dense_native` (where :data:`NATIVE_DENSE_GRAD`), the weight gradient with
-    :mod:`conv_weight_grad_cpu` as a 1x1 convolution. XLA:CPU otherwise transposes both operands
-    for ``x^T dy`` (the attention's projections and FFN at 2x72x96: one 7 MB copy each) and runs
-    128 -> 128 at 83 GFLOP/s (native: 220-270). Everything else goes to lax.
+    :mod:`conv_weight_grad_cpu` as a 1x1 convolution (its :func:`~conv_weight_grad_cpu.matmul_tn`). XLA:CPU
+    otherwise transposes both operands for ``x^T dy`` (the attention's projections and FFN at 2x72x96: one
+    7 MB copy each) and runs 128 -> 128 at 83 GFLOP/s (native: 220-270 on an AVX-512 machine). On the
+    2-core AVX2 machine matmul_tn against the convolution kernel's 1x1 case (``/tmp`` harness, 7 interleaved
+    rounds, 2026-12-17): 256 -> 1024 at 2x72x96 64.2 -> 51.7 ms, 1024 -> 128 51.6 -> 42.0 ms, 128 -> 128
+    6.3 -> 4.7 ms; with the Winograd kernel gradients' products on it too, the flow train step went
+    8.99-9.14 -> 8.63-8.73 s (one process, 4 interleaved rounds). Everything else goes to lax.
     """
     dims = tuple(tuple(tuple(int(i) for i in axes) for axes in pair) for pair in dimension_numbers)
     if (lhs.ndim == 4 and rhs.ndim == 2 and dims == (((3,), (0,)), ((), ()))
