@@ -13,14 +13,15 @@ Why: the 3x3 convolutions (the TRN's, the refinement's and the upsampler's; forw
 gradients) took about 10.6 of the 18 s of op time in a profile of the paper model's flow train step at
 288x384 on the 2-core CPU. XLA:CPU runs the 16 products as one batched matrix product at its matmul
 speed; the input transform, a strided gather that XLA runs at 55-75 ms for (72, 96, 384), is the native
-kernel ``ematch_jax/native/winograd.cc`` (2-4 ms). Measured on the 2-core AVX2 machine, float32
-(``python experiments/bench_winograd.py``): see :data:`MEASURED`.
+kernel ``ematch_jax/native/winograd.cc`` (2-4 ms), as is the output transform's transpose (the kernel
+gradient's, 5.6-8.3 -> 2.9 ms); the kernel gradient's 16 products are the native ``matmul_tn``. Measured
+on the 2-core AVX2 machine, float32 (``python experiments/bench_winograd.py``): see :data:`MEASURED`.
 
 The derivatives are Winograd convolutions too: the input gradient is the same transform of ``dy`` with the
 kernel turned by 180 degrees and its channels swapped, the kernel gradient is ``G^T (V^T dM) G`` with
 ``V`` the input's transform and ``dM = A dy A^T`` the output transform's transpose.
 
-Functions: :func:`input_transform` (native), :func:`output_transform`, :func:`output_transform_transpose`,
+Functions: :func:`input_transform` (native), :func:`output_transform`, :func:`output_transform_transpose` (native),
 :func:`kernel_transform`, :func:`kernel_transform_transpose`, :func:`conv3x3` (with its ``custom_vjp``)
 and :func:`pays` (where the layers use it).
 """
@@ -35,9 +36,13 @@ import numpy as np
 from ematch_jax import native
 
 __all__ = ["available", "conv3x3", "input_transform", "kernel_transform", "kernel_transform_transpose",
-           "output_transform", "output_transform_transpose", "pays", "supports", "TARGET"]
+           "output_transform", "output_transform_transpose", "output_transform_transpose_xla", "pays", "supports",
+           "TARGET", "OUTPUT_TRANSPOSE_TARGET"]
 
 TARGET = "ematch_jax_winograd_input_f32"
+OUTPUT_TRANSPOSE_TARGET = "ematch_jax_winograd_output_transpose_f32"
+#: the output transform's transpose (the kernel gradient's dM) with the native kernel (else XLA's adds and stack)
+NATIVE_OUTPUT_TRANSPOSE = True
 #: the kernel gradient's 16 products ``V^T dM`` with the native ``matmul_tn`` (else XLA's batched dot)
 NATIVE_WEIGHT_PRODUCT = True
 THREADS = 16  # at most this many threads (the caller's and XLA's pool threads) for the input transform
@@ -147,7 +152,8 @@ def _combine(parts, matrix):
 def output_transform(m: jax.Array, shape: tuple) -> jax.Array:
     """``A^T m A`` of every tile: ``m (16, N * H/2 * W/2, Co)`` -> ``y (N, H, W, Co)`` with ``shape = (N, H, W, Co)``.
 
-    ``y[n, 2i + r, 2j + c] = sum_{p,q} AT[r, p] AT[c, q] m[4 p + q, (n H/2 + i) W/2 + j]``.
+    ``y[n, 2i + r, 2j + c] = sum_{p,q} AT[r, p] AT[c, q] m[4 p + q, (n H/2 + i) W/2 + j]``. XLA's adds: they
+    fuse with the layer's bias (a native pass measured 1.2-1.9x slower, the bias added after it).
     """
     n, h, w, co = shape
     m = m.reshape(4, 4, n, h // 2, w // 2, co)
@@ -159,7 +165,23 @@ def output_transform(m: jax.Array, shape: tuple) -> jax.Array:
 
 def output_transform_transpose(dy: jax.Array) -> jax.Array:
     """The transpose of :func:`output_transform`: ``dy (N, H, W, Co)`` -> ``(16, N * H/2 * W/2, Co)``,
-    ``[4 p + q, t] = sum_{r,c} AT[r, p] AT[c, q] dy[n, 2i + r, 2j + c]``."""
+    ``[4 p + q, t] = sum_{r,c} AT[r, p] AT[c, q] dy[n, 2i + r, 2j + c]``. Float32 on a CPU with the native
+    kernels: ``ematch_jax/native/winograd.cc``, the same bits as :func:`output_transform_transpose_xla` in one
+    pass (XLA's adds and 16-way stack: 5.6 -> 2.9 ms for (2, 144, 192, 32), 8.3 -> 2.9 ms for (1, 72, 96, 384)).
+    """
+    n, h, w, co = dy.shape
+    if h % 2 or w % 2:
+        raise ValueError(f"ematch_jax/winograd.py: output_transform_transpose needs (N, H, W, C) with H and W even; "
+                         f"got {dy.shape}")
+    if NATIVE_OUTPUT_TRANSPOSE and dy.dtype == jnp.float32 and available() and jax.default_backend() == "cpu":
+        call = jax.ffi.ffi_call(OUTPUT_TRANSPOSE_TARGET, jax.ShapeDtypeStruct((16, n * (h // 2) * (w // 2), co), jnp.float32),
+                                vmap_method="sequential")
+        return call(dy, threads=np.int64(THREADS))
+    return output_transform_transpose_xla(dy)
+
+
+def output_transform_transpose_xla(dy: jax.Array) -> jax.Array:
+    """:func:`output_transform_transpose` in XLA."""
     n, h, w, co = dy.shape
     e = dy.reshape(n, h // 2, 2, w // 2, 2, co)
     cols = [_combine([e[:, :, r, :, c] for r in range(2)], AT.T) for c in range(2)]  # [c][p]

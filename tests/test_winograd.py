@@ -45,6 +45,19 @@ def test_input_transform_is_exact(shape):
     np.testing.assert_array_equal(np.asarray(winograd.input_transform(x)), np.asarray(_reference_input_transform(x)))
 
 
+@pytest.mark.parametrize("shape", [(1, 2, 2, 1), (2, 6, 8, 3), (1, 10, 4, 19), (3, 4, 6, 130)])
+def test_output_transform_transpose_is_exact(shape):
+    """The native transpose of the output transform: the same adds in the same order as its XLA definition,
+    the same bits (zeros included: it negates, -0 for 0)."""
+    n, h, w, c = shape
+    rng = np.random.default_rng(6)
+    dy = _rand(rng, n, h, w, c) * jnp.asarray(rng.random((n, h, w, c)) > 0.2, jnp.float32)
+    ours, xla = winograd.output_transform_transpose(dy), winograd.output_transform_transpose_xla(dy)
+    np.testing.assert_array_equal(np.asarray(ours), np.asarray(xla))
+    np.testing.assert_array_equal(np.signbit(ours), np.signbit(xla))
+    assert winograd.OUTPUT_TRANSPOSE_TARGET in str(jax.make_jaxpr(winograd.output_transform_transpose)(dy))
+
+
 def test_transforms_and_their_transposes():
     """output_transform_transpose and kernel_transform_transpose are the transposes: <T a, b> = <a, T^T b>."""
     rng = np.random.default_rng(2)
@@ -87,6 +100,8 @@ def test_bad_input_names_the_problem():
         winograd.input_transform(jnp.zeros((1, 5, 4, 3), jnp.float32))
     with pytest.raises(ValueError, match="float32"):
         winograd.input_transform(jnp.zeros((1, 4, 4, 3), jnp.float16))
+    with pytest.raises(ValueError, match="winograd.py.*H and W even"):
+        winograd.output_transform_transpose(jnp.zeros((1, 4, 5, 3), jnp.float32))
 
 
 def test_layers_choose_winograd_where_it_pays(monkeypatch):

@@ -12,7 +12,9 @@ source                     handler, registered as                           call
                            ``ematch_jax_attention_f32`` (``_bwd``)
 ``dense.cc``               ``EmatchDenseF32``, ``ematch_jax_dense_f32``     :mod:`ematch_jax.model.layers` (input gradients)
 ``winograd.cc``            ``EmatchWinogradInputF32``,                      :mod:`ematch_jax.winograd`
-                           ``ematch_jax_winograd_input_f32``
+                           ``EmatchWinogradOutputTransposeF32``:
+                           ``ematch_jax_winograd_input_f32``,
+                           ``ematch_jax_winograd_output_transpose_f32``
 ``matmul_tn.cc``           ``EmatchMatmulTnF32``,                           :mod:`ematch_jax.model.conv_weight_grad_cpu`
                            ``ematch_jax_matmul_tn_f32``                     (1x1 and Winograd weight gradients)
 =========================  ===============================================  ==========================================
@@ -72,6 +74,7 @@ TARGETS = {
     "ematch_jax_attention_bwd_f32": "EmatchAttentionBwdF32",
     "ematch_jax_dense_f32": "EmatchDenseF32",
     "ematch_jax_winograd_input_f32": "EmatchWinogradInputF32",
+    "ematch_jax_winograd_output_transpose_f32": "EmatchWinogradOutputTransposeF32",
     "ematch_jax_matmul_tn_f32": "EmatchMatmulTnF32",
 }
 FLAGS = ("-O3", "-std=c++17", "-shared", "-fPIC")

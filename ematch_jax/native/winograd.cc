@@ -17,6 +17,7 @@
 // (W + 2, 4, C) buffer of the task's thread; then each tile's column transform reads 4 of its columns.
 #include <algorithm>
 #include <cstdint>
+#include <string>
 #include <vector>
 
 #include "parallel.h"
@@ -96,9 +97,74 @@ ffi::Error WinogradInput(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> x, ffi::Res
   return ffi::Error::Success();
 }
 
+// The transpose of the output transform y = A^T m A (A^T = [[1, 1, 1, 0], [0, 1, -1, -1]]), for the kernel
+// gradient: out[4 p + q, tile] = sum_{r, c} A^T[r, p] A^T[c, q] dy[2i + r, 2j + c], over r first, then c, in
+// the order of ematch_jax/winograd.py's XLA definition (A = [[1, 0], [1, 1], [1, -1], [0, -1]] per axis):
+// the same bits. Tasks of one tile row each.
+inline void OutTransposed(Vec e0, Vec e1, Vec* v) {
+  v[0] = e0;
+  v[1] = Add(e0, e1);
+  v[2] = Sub(e0, e1);
+  v[3] = Mul(e1, Set1(-1.0f));  // -e1, as XLA's negation (-0 for 0)
+}
+
+void OutputTransposeTileRow(const float* dy, int64_t h, int64_t w, int64_t c, int64_t n, int64_t i, int64_t tiles,
+                            float* v) {
+  const int64_t tw = w / 2, vecs = VectorsOf(c), t0 = (n * (h / 2) + i) * tw;
+  const Tail last = LastTail(c);
+  const float* rows[2] = {dy + ((n * h + 2 * i) * w) * c, dy + ((n * h + 2 * i + 1) * w) * c};
+  for (int64_t j = 0; j < tw; ++j) {
+    for (int64_t k = 0; k < vecs; ++k) {
+      const Tail t = k + 1 == vecs ? last : TailOf(kLanes);
+      Vec cols[2][4];  // cols[c][p]: over the 2 rows of column 2j + c
+      for (int cc = 0; cc < 2; ++cc)
+        OutTransposed(LoadTail(t, rows[0] + (2 * j + cc) * c + k * kLanes),
+                      LoadTail(t, rows[1] + (2 * j + cc) * c + k * kLanes), cols[cc]);
+      for (int p = 0; p < 4; ++p) {
+        Vec o[4];
+        OutTransposed(cols[0][p], cols[1][p], o);
+        for (int q = 0; q < 4; ++q) StoreTail(t, v + ((4 * p + q) * tiles + t0 + j) * c + k * kLanes, o[q]);
+      }
+    }
+  }
+}
+
+// Checks (16, N * H/2 * W/2, C) against (N, H, W, C); the tile count or an error.
+ffi::Error CheckTiles(const char* what, ffi::Span<const int64_t> planes, ffi::Span<const int64_t> image, int64_t* tiles) {
+  if (planes.size() != 3 || image.size() != 4)
+    return ffi::Error::InvalidArgument(std::string(what) + ": the planes must be rank 3, the image rank 4");
+  if (image[1] % 2 || image[2] % 2) return ffi::Error::InvalidArgument(std::string(what) + ": H and W must be even");
+  *tiles = image[0] * (image[1] / 2) * (image[2] / 2);
+  if (planes[0] != 16 || planes[1] != *tiles || planes[2] != image[3])
+    return ffi::Error::InvalidArgument(std::string(what) + ": the planes must be (16, N * H/2 * W/2, C) of the (N, H, W, C) image");
+  return ffi::Error::Success();
+}
+
+ffi::Error WinogradOutputTranspose(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> dy, ffi::ResultBuffer<ffi::F32> v,
+                                   int64_t threads) {
+  int64_t tiles;
+  const auto dd = dy.dimensions();
+  if (ffi::Error e = CheckTiles("winograd_output_transpose", v->dimensions(), dd, &tiles); e.failure()) return e;
+  const int64_t n = dd[0], h = dd[1], w = dd[2], c = dd[3];
+  if (tiles == 0 || c == 0) return ffi::Error::Success();
+  const float* d = dy.typed_data();
+  float* vd = v->typed_data();
+  ParallelFor(pool, n * (h / 2), threads, [&](int64_t task) {
+    OutputTransposeTileRow(d, h, w, c, task / (h / 2), task % (h / 2), tiles, vd);
+  });
+  return ffi::Error::Success();
+}
+
 }  // namespace
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(EmatchWinogradInputF32, WinogradInput,
+                              ffi::Ffi::Bind()
+                                  .Ctx<ffi::ThreadPool>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>()
+                                  .Attr<int64_t>("threads"));
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(EmatchWinogradOutputTransposeF32, WinogradOutputTranspose,
                               ffi::Ffi::Bind()
                                   .Ctx<ffi::ThreadPool>()
                                   .Arg<ffi::Buffer<ffi::F32>>()
