@@ -22,7 +22,7 @@
 // blocks of kKeys reused across the query tiles), takes each row's max, exponent and sum, then accumulates
 // P v in tiles of 6 queries x kPanel channels over the same key blocks and divides by the sums.
 //
-// Backward work, per block of kBwdRows queries: S = q k^T again (k packed as above), P = exp(S + mask - lse),
+// Backward work, per block of kRows queries: S = q k^T again (k packed as above), P = exp(S + mask - lse),
 // dP = dout v^T (v packed likewise), dS = scale P (dP - rowsum(dout * out)); dq = dS k for the block, and
 // P^T dout, dS^T q added to the group's (M, C) dv, dk accumulators (5 products, no score matrix in
 // memory). A small group is one task; a larger group's blocks are split into kParts fixed parts, each
@@ -46,10 +46,6 @@ using namespace ematch_native;  // NOLINT: ParallelFor and the tiles
 namespace {
 
 constexpr int64_t kRows = 48;  // queries per task
-#ifndef EMATCH_BWD_ROWS
-#define EMATCH_BWD_ROWS 48
-#endif
-constexpr int64_t kBwdRows = EMATCH_BWD_ROWS;
 constexpr int64_t kGroupScores = 128 * 1024;  // groups with at most this many scores run as one task
 constexpr int64_t kParts = 8;  // backward of a larger group: its query blocks in this many fixed parts
 
@@ -214,7 +210,7 @@ struct Grads {
 
 // Backward, queries [i0, i1) of group g with its packed keys kt and values vt: recomputes P = exp(S - lse),
 // dS = scale P (dO v^T - rowsum(dO o)); writes dq = dS k of these queries and adds P^T dO, dS^T q to the
-// group's (M, C) accumulators dv_acc, dk_acc. s, t: (kBwdRows, M) scratch; og: (kBwdRows, C).
+// group's (M, C) accumulators dv_acc, dk_acc. s, t: (kRows, M) scratch; og: (kRows, C).
 void BwdBlock(const Problem& p, const Grads& gr, const float* kt, const float* vt, int64_t g, int64_t i0, int64_t i1,
               float* s, float* t, float* og, float* dk_acc, float* dv_acc) {
   const int64_t rows = i1 - i0, m = p.m, c = p.c;
@@ -266,7 +262,7 @@ ffi::Error AttentionBwd(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> q, ffi::Buff
     return ffi::Error::Success();
   }
   const Grads gr{out.typed_data(), lse.typed_data(), dout.typed_data(), dq->typed_data(), dk->typed_data(), dv->typed_data()};
-  const int64_t packed = p.PackedFloats(), mc = p.m * p.c, blocks = (p.l + kBwdRows - 1) / kBwdRows;
+  const int64_t packed = p.PackedFloats(), mc = p.m * p.c, blocks = (p.l + kRows - 1) / kRows;
   const bool small = p.l * p.m <= kGroupScores;
   // A small group is one task. A larger group's query blocks go to kParts fixed parts (whatever the thread
   // count), each with its own dk, dv accumulators, added in part order at the end: the same bits every time.
@@ -298,11 +294,11 @@ ffi::Error AttentionBwd(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> q, ffi::Buff
     float* dv_acc = small ? Scratch(6, mc) : dk_acc + mc;
     std::fill(dk_acc, dk_acc + mc, 0.0f);
     std::fill(dv_acc, dv_acc + mc, 0.0f);
-    float* s = Scratch(2, kBwdRows * p.m);
-    float* tt = Scratch(3, kBwdRows * p.m);
-    float* og = Scratch(4, kBwdRows * p.c);
+    float* s = Scratch(2, kRows * p.m);
+    float* tt = Scratch(3, kRows * p.m);
+    float* og = Scratch(4, kRows * p.c);
     for (int64_t b = part * blocks / parts; b < (part + 1) * blocks / parts; ++b)
-      BwdBlock(p, gr, kt, vt, g, b * kBwdRows, std::min(p.l, (b + 1) * kBwdRows), s, tt, og, dk_acc, dv_acc);
+      BwdBlock(p, gr, kt, vt, g, b * kRows, std::min(p.l, (b + 1) * kRows), s, tt, og, dk_acc, dv_acc);
     if (small) {
       for (int64_t j = 0; j < p.m; ++j) {
         std::copy(dk_acc + j * p.c, dk_acc + (j + 1) * p.c, p.KeyRow(gr.dk, g, j));
