@@ -8,12 +8,13 @@
 // output gradient's). Built and loaded by ematch_jax/native/__init__.py; called from
 // ematch_jax/model/conv_weight_grad_cpu.py (matmul_tn), which says why.
 //
-// Work (BLIS's order): K is cut into kParts-at-most fixed parts; a part walks its K in blocks of kc rows
-// (as many as keep the block of a in a quarter of this CPU's L2, 16 to 256). Per block the rows of a are
-// packed into micro-panels of 6 columns, (kc, 6) each, and those of bm into panels of kPanel columns,
-// (kc, kPanel) each (tiles.h's tile shape: AVX-512 6 x 64, AVX2 6 x 16), zero-padded; then each panel of
-// bm (in L1) meets every micro-panel of a (in L2) in one register tile, and the tile's sums are added to
-// the part's c. Tasks are (batch, part, group of bm panels); the groups only split the work.
+// Work (BLIS's order): K is cut into at most kParts fixed parts (of at least kPartRows rows); a part walks
+// its K in blocks of kc rows (as many as keep the block of a in half this CPU's L2, 64 to 512). Per block
+// the rows of a are packed into micro-panels of 6 columns, (kc, 6) each, and those of bm into panels of
+// kPanel columns, (kc, kPanel) each (tiles.h's tile shape: AVX-512 6 x 64, AVX2 6 x 16), zero-padded;
+// then each panel of bm (in L1) meets every micro-panel of a (in L2) in one register tile, and the tile's
+// sums are added to the part's c (its rows prefetched while the tile computes). Tasks are (batch, part,
+// group of bm panels); the groups only split the work.
 //
 // Determinism: each c element is, per part, the sum of its blocks in order (each block one fixed chain
 // of fused multiply-adds from zero), and the parts are added in order at the end. The parts and blocks
