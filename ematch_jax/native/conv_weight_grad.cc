@@ -30,8 +30,6 @@
 #include <memory>
 #include <vector>
 
-#include <unistd.h>
-
 #include "parallel.h"
 #include "simd.h"
 #include "xla/ffi/api/ffi.h"
@@ -199,15 +197,6 @@ void BandBlock(const Geometry& g, const float* x, const float* dy, float* dw, in
   }
 }
 
-// This CPU's L2 cache (per core) in bytes, or 1 MiB where the C library does not say.
-inline int64_t L2Bytes() {
-  static const int64_t bytes = [] {
-    const long v = sysconf(_SC_LEVEL2_CACHE_SIZE);
-    return v > 0 ? static_cast<int64_t>(v) : int64_t{1} << 20;
-  }();
-  return bytes;
-}
-
 // Input channel blocks are a multiple of this: of every tile height (16, 12, 8, 6; AVX2 12, 6, 4).
 constexpr int64_t kChannelQuantum = 48;
 
@@ -218,7 +207,8 @@ constexpr int64_t kChannelQuantum = 48;
 void Band(const Geometry& g, const float* x, const float* dy, float* dw, int64_t n, int64_t h0, int64_t h1) {
   const int64_t x_rows = (h1 - h0 - 1) * g.sh + g.kh;
   const int64_t channel_bytes = std::max<int64_t>(x_rows * g.w * 4, 1);
-  const int64_t block = std::max(kChannelQuantum, L2Bytes() / 2 / channel_bytes / kChannelQuantum * kChannelQuantum);
+  const int64_t block =
+      std::max(kChannelQuantum, L2Bytes(int64_t{1} << 20) / 2 / channel_bytes / kChannelQuantum * kChannelQuantum);
   for (int64_t c_lo = 0; c_lo < g.ci; c_lo += block)
     BandBlock(g, x, dy, dw, n, h0, h1, c_lo, std::min(g.ci, c_lo + block));
 }

@@ -23,8 +23,6 @@
 #include <cstdint>
 #include <memory>
 
-#include <unistd.h>
-
 #include "parallel.h"
 #include "simd.h"
 #include "tiles.h"
@@ -43,19 +41,11 @@ struct Shape {
   int64_t batch, k, m, n;
 };
 
-// This CPU's L2 cache (per core) in bytes, or 512 KiB where the C library does not say.
-inline int64_t L2Bytes() {
-  static const int64_t bytes = [] {
-    const long v = sysconf(_SC_LEVEL2_CACHE_SIZE);
-    return v > 0 ? static_cast<int64_t>(v) : int64_t{512} << 10;
-  }();
-  return bytes;
-}
-
 // Rows of K per block: the packed block of a, (kc, M), in half the L2 (at least kMinBlock rows, so that
 // the tiles' sums are added to c rarely).
 inline int64_t BlockRows(int64_t m) {
-  return std::clamp<int64_t>(L2Bytes() / 2 / (4 * std::max<int64_t>(m, 1)) / 16 * 16, kMinBlock, kMaxBlock);
+  const int64_t l2 = L2Bytes(int64_t{512} << 10);
+  return std::clamp<int64_t>(l2 / 2 / (4 * std::max<int64_t>(m, 1)) / 16 * 16, kMinBlock, kMaxBlock);
 }
 
 inline int64_t Parts(int64_t k) { return std::clamp<int64_t>(k / kPartRows, 1, kParts); }

@@ -1,5 +1,6 @@
 // ParallelFor for the native kernels: fn(k) for k in [0, count) on the calling thread and up to
-// (threads - 1) tasks on XLA's CPU thread pool, claiming k from an atomic counter.
+// (threads - 1) tasks on XLA's CPU thread pool, claiming k from an atomic counter; and L2Bytes, the
+// per-core cache size their blocks are sized by.
 #pragma once
 
 #include <algorithm>
@@ -9,9 +10,17 @@
 #include <thread>
 #include <utility>
 
+#include <unistd.h>
+
 #include "xla/ffi/api/ffi.h"
 
 namespace ematch_native {
+
+// This CPU's L2 cache (per core) in bytes, or `fallback` where the C library does not say.
+inline int64_t L2Bytes(int64_t fallback) {
+  static const long v = sysconf(_SC_LEVEL2_CACHE_SIZE);
+  return v > 0 ? static_cast<int64_t>(v) : fallback;
+}
 
 template <typename Fn>
 void ParallelFor(xla::ffi::ThreadPool& pool, int64_t count, int64_t threads, Fn fn) {
