@@ -9,16 +9,16 @@ import importlib
 __version__ = "0.1.0"
 
 _LAZY = {
-    "voxel_grid": "ematch_jax.voxel",
-    "subsample_events": "ematch_jax.voxel",
-    "shorten_window": "ematch_jax.voxel",
-    "Predictor": "ematch_jax.inference",
-    "save_model": "ematch_jax.checkpoint",
-    "load_model": "ematch_jax.checkpoint",
-    "load_state_dict": "ematch_jax.torch_pth",
-    "flow_metrics": "ematch_jax.metrics",
-    "disparity_metrics": "ematch_jax.metrics",
-    "evaluate": "ematch_jax.evaluation",
+    "voxel_grid": "ematch_jax.data.voxel",
+    "subsample_events": "ematch_jax.data.voxel",
+    "shorten_window": "ematch_jax.data.voxel",
+    "Predictor": "ematch_jax.eval.predictor",
+    "save_model": "ematch_jax.io.model_dir",
+    "load_model": "ematch_jax.io.model_dir",
+    "load_state_dict": "ematch_jax.io.torch_pth",
+    "flow_metrics": "ematch_jax.eval.metrics",
+    "disparity_metrics": "ematch_jax.eval.metrics",
+    "evaluate": "ematch_jax.eval.evaluation",
 }
 
 

@@ -1,13 +1,13 @@
 """Small timing helpers shared by the micro-benchmarks in this folder.
 
-Importing it applies :func:`ematch_jax.host_memory.keep_freed_memory` (before JAX's first computation),
+Importing it applies :func:`ematch_jax.kernels.host_memory.keep_freed_memory` (before JAX's first computation),
 as the command-line tools do, so that benchmarks time what users run.
 """
 from __future__ import annotations
 
 import time
 
-from ematch_jax.host_memory import keep_freed_memory
+from ematch_jax.kernels.host_memory import keep_freed_memory
 
 keep_freed_memory()
 
@@ -59,30 +59,15 @@ def steal_fraction(before, after) -> float | None:
 
 
 def loop_free_flops(lower) -> float | None:
-    """FLOPs of a computation as XLA's cost analysis counts them with the attention's query loop
-    unrolled (other loops, e.g. the TRN's with ``scan_unroll=False``, still count one trip).
-
-    ``lower``: a callable returning the ``jax.stages.Lowered`` computation; it is called with the
-    native CPU kernels off (``ematch_jax.native``: their custom calls count no FLOPs; the XLA
-    programs that stand in for them count their own) and with the CPU attention's query chunking off
-    (``ematch_jax.model.attention.QUERY_CHUNK_ROWS = None``).
-    The chunks run in a ``while`` loop, whose body the cost analysis counts once, not once per
-    trip: at 480x640 that hides 267 of 1368 GFLOPs. Chunking changes no arithmetic, so the
-    one-pass program's count is the chunked program's true count. Returns None where the
-    backend has no cost analysis.
+    """FLOPs of a computation as XLA's cost analysis counts them, from ``lower()``: the ``jax.stages.Lowered``
+    of the same computation built with ``Ops()`` (plain XLA). The CPU kernels' custom calls count no FLOPs
+    and the CPU attention's query chunks run in a loop whose body the analysis counts once; the XLA form has
+    neither and the same arithmetic, so its count is the true one. None where the backend has no cost analysis.
     """
-    from ematch_jax import native
-    from ematch_jax.model import attention
-
-    saved = attention.QUERY_CHUNK_ROWS
-    attention.QUERY_CHUNK_ROWS = None
     try:
-        with native.disabled():  # the cost analysis counts nothing in a custom call
-            ca = lower().cost_analysis()
+        ca = lower().cost_analysis()
     except Exception:  # noqa: BLE001 - not every backend implements cost_analysis
         return None
-    finally:
-        attention.QUERY_CHUNK_ROWS = saved
     if isinstance(ca, (list, tuple)):
         ca = ca[0] if ca else {}
     return float(ca["flops"]) if ca and "flops" in ca else None
@@ -209,3 +194,36 @@ def ratio_to_adjacent_peak(flops: float, timed: dict) -> dict:
 
     per_run = [t * p / flops for t, p in zip(timed["times_s"], timed["peak_around_run_flops_per_s"])]
     return {"per_run": [round(r, 4) for r in per_run], "median": statistics.median(per_run)}
+
+
+def micro_args(doc: str, argv, *, repeats: int = 7, name: str = "repeats"):
+    """The micro-benchmarks' command line: ``--<name> N`` (default ``repeats``) and ``--quick`` (2 of them)."""
+    import argparse
+
+    ap = argparse.ArgumentParser(description=doc.split("\n")[0])
+    ap.add_argument(f"--{name}", type=int, default=repeats)
+    ap.add_argument("--quick", action="store_true")
+    args = ap.parse_args(argv)
+    if args.quick:
+        setattr(args, name, 2)
+    return args
+
+
+def kernels_here() -> tuple[str | None, str | None]:
+    """``(why the CPU kernels cannot run here or None, the instruction set they are built for here)``."""
+    from ematch_jax.kernels import cpu_ops_unavailable_reason
+    from ematch_jax.kernels.native import instruction_set
+
+    return cpu_ops_unavailable_reason(), instruction_set("auto")
+
+
+def emit(doc: dict, out: str | None = None) -> int:
+    """Print ``doc`` as indented JSON (and write it to ``out`` when given); returns 0 (an exit status)."""
+    import json
+    from pathlib import Path
+
+    text = json.dumps(doc, indent=2)
+    print(text)
+    if out:
+        Path(out).write_text(text + "\n")
+    return 0

@@ -81,7 +81,8 @@ def train_command(data: Path, workdir: Path, overrides: dict, *, steps: int, rec
 
 def count_params(model_dir: Path) -> int:
     """Scalar parameters of a model directory."""
-    from ematch_jax.checkpoint import count_params as _count, load_params
+    from ematch_jax.io.model_dir import load_params
+    from ematch_jax.model import count_params as _count
 
     return _count(load_params(model_dir))
 
@@ -134,7 +135,7 @@ def run_variant(name: str, *, data: Path, out: Path, steps: int, recipe: str, ex
     model_dir = vdir / "train" / "export" / "last"
 
     from ematch_jax.data.dsec import DSECDisparity, DSECFlow
-    from ematch_jax.evaluation import checkpoint_predictor, evaluate
+    from ematch_jax.eval.evaluation import checkpoint_predictor, evaluate
     from ematch_jax.train.trainer import setup_compile_cache
 
     setup_compile_cache(None)  # the same persistent XLA cache as training: reruns skip compiling

@@ -164,9 +164,9 @@ def sgbm_disparity(representation: str = "event count", max_disparity: int | Non
 # --------------------------------------------------------------------------------------------------
 def open_split(data: str, task: str, split: str, *, cache_dir: str | None = None, bins: int = 15):
     """``DSECFlow`` / ``DSECDisparity`` of ``split``."""
-    from ematch_jax.data.dsec import DSECDisparity, DSECFlow
+    from ematch_jax.data.dsec import dataset_class
 
-    cls = DSECFlow if task == "flow" else DSECDisparity
+    cls = dataset_class(task)
     return cls(data, split, bins=bins, cache_dir=cache_dir)
 
 
@@ -174,7 +174,7 @@ def run_baselines(data: str, *, tasks=("flow", "disparity"), split: str = "val",
                   max_samples: int | None = None, cache_dir: str | None = None, use_opencv: bool = True,
                   progress: bool = True, log=print) -> dict:
     """Evaluate every baseline row of ``tasks`` on ``split``; returns the JSON document."""
-    from ematch_jax.evaluation import (
+    from ematch_jax.eval.evaluation import (
         best_constant_disparity, constant_disparity_predictor, evaluate, zero_flow_predictor,
     )
 

@@ -1,6 +1,6 @@
 """Weight gradients of the paper model's convolutions at its training shapes (288x384, batch 1): XLA's
 own, the per-tap GEMMs (``layers.conv_weight_grad_taps``, stride 1 only) and the native CPU kernel
-(``ematch_jax/native/conv_weight_grad.cc``); prints JSON with milliseconds (median) and GFLOP/s.
+(``ematch_jax/kernels/native/conv_weight_grad.cc``); prints JSON with milliseconds (median) and GFLOP/s.
 
     python experiments/bench_conv_grad.py              # the shapes below, 7 repeats
     python experiments/bench_conv_grad.py --quick      # two small shapes, 2 repeats (smoke test)
@@ -11,7 +11,6 @@ refinement's ConvGRU and motion-encoder convolutions (one estimate at 1/4 resolu
 """
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 from pathlib import Path
@@ -32,19 +31,17 @@ QUICK = [(1, 24, 32, 32, 32, 3, 1), (1, 24, 32, 16, 24, 3, 2)]
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--repeats", type=int, default=7)
-    ap.add_argument("--quick", action="store_true")
-    args = ap.parse_args(argv)
+    args = _bench.micro_args(__doc__, argv)
 
     import jax
     import jax.numpy as jnp
     import numpy as np
 
-    from ematch_jax.model import conv_weight_grad_cpu as cw
-    from ematch_jax.model import layers
+    from ematch_jax.kernels import weight_grad as cw
+    from ematch_jax.kernels.conv import conv_weight_grad_taps
 
-    repeats = 2 if args.quick else args.repeats
+    reason, isa = _bench.kernels_here()
+    repeats = args.repeats
     rows = []
     rng = np.random.default_rng(0)
     for n, h, w, ci, co, k, s in (QUICK if args.quick else SHAPES):
@@ -63,19 +60,18 @@ def main(argv=None) -> int:
         row = {"shape": f"{k}x{k} {ci}->{co} stride {s} at {n}x{h}x{w}", "gflop": round(flops / 1e9, 3),
                "xla_ms": round(_bench.timed(jax.jit(xla), (x, dy), repeats), 2)}
         if s == 1:
-            taps = jax.jit(lambda x, dy, k=k: layers.conv_weight_grad_taps(x, dy, (k, k)))
+            taps = jax.jit(lambda x, dy, k=k: conv_weight_grad_taps(x, dy, (k, k)))
             row["taps_ms"] = round(_bench.timed(taps, (x, dy), repeats), 2)
-        if cw.available():
-            native = jax.jit(lambda x, dy, k=k, s=s, p=p: cw.conv_weight_grad(x, dy, (k, k), (s, s), p))
+        if reason is None:
+            native = jax.jit(lambda x, dy, k=k, s=s, p=p: cw.conv_weight_grad(x, dy, (k, k), (s, s), p, isa=isa))
             row["native_ms"] = round(_bench.timed(native, (x, dy), repeats), 2)
             row["native_gflops_per_s"] = round(flops / row["native_ms"] / 1e6, 1)
             row["native_speedup_vs_best_other"] = round(min(row["xla_ms"], row.get("taps_ms", 1e9)) / row["native_ms"], 2)
         rows.append(row)
         print(json.dumps(row), file=sys.stderr, flush=True)
-    out = {"benchmark": "conv_weight_grad", "jax": jax.__version__, "native_available": cw.available(),
-           "native_unavailable_reason": cw.unavailable_reason(), "repeats": repeats, "shapes": rows}
-    print(json.dumps(out, indent=2))
-    return 0
+    out = {"benchmark": "conv_weight_grad", "jax": jax.__version__, "native_available": reason is None,
+           "native_unavailable_reason": reason, "native_instruction_set": isa, "repeats": repeats, "shapes": rows}
+    return _bench.emit(out)
 
 
 if __name__ == "__main__":

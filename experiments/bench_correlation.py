@@ -20,9 +20,10 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from ematch_jax import native  # noqa: E402
-from ematch_jax.correlation import (METHODS, all_pairs_correlation, local_correlation_lookup,  # noqa: E402
-                                    lookup_from_volume, native_applies)
+from ematch_jax.kernels import CpuOptions, cpu_ops_unavailable_reason  # noqa: E402
+from ematch_jax.kernels.correlation import CpuCorrelation  # noqa: E402
+from ematch_jax.model.correlation import (METHODS, all_pairs_correlation, local_correlation_lookup,  # noqa: E402
+                                          lookup_from_volume)
 
 
 from _bench import temp_mib, timed  # noqa: E402
@@ -36,9 +37,9 @@ def main():
     p.add_argument("--channels", type=int, default=128)
     p.add_argument("--radius", type=int, default=4)
     p.add_argument("--repeat", type=int, default=5)
-    p.add_argument("--variants", default=",".join(m for m in METHODS if m != "auto") + ",taps:10,volume",
-                   help="comma-separated: native, taps, rows, taps:<unroll>, volume (the release's all-pairs "
-                        "volume); native is skipped where the native kernels are unavailable")
+    p.add_argument("--variants", default="native," + ",".join(METHODS) + ",taps:10,volume",
+                   help="comma-separated: native (cpu_ops' CpuCorrelation), taps, rows, taps:<unroll>, volume (the "
+                        "release's all-pairs volume); native is skipped where the native kernels are unavailable")
     p.add_argument("--no-backward", action="store_true")
     a = p.parse_args()
     rng = np.random.default_rng(0)
@@ -48,10 +49,15 @@ def main():
     grid = np.stack(np.meshgrid(np.arange(a.width), np.arange(a.height), indexing="xy"), -1)
     coords = jnp.asarray(grid[None] + rng.normal(scale=3.0, size=(a.batch, a.height, a.width, 2)), jnp.float32)
     for v in a.variants.split(","):
-        if v == "native" and not native_applies(f0):
-            print(json.dumps({"variant": v, "skipped": f"native kernels unavailable: {native.unavailable_reason()}"}))
+        if v == "native" and cpu_ops_unavailable_reason():
+            print(json.dumps({"variant": v, "skipped": f"native kernels unavailable: {cpu_ops_unavailable_reason()}"}))
             continue
-        if v == "volume":
+        if v == "native":
+            from ematch_jax.kernels.native import instruction_set
+
+            op = CpuCorrelation(CpuOptions(isa=instruction_set("auto")))
+            look = lambda x, y, c: op(x, y, c, radius=a.radius)  # noqa: E731
+        elif v == "volume":
             look = lambda x, y, c: lookup_from_volume(all_pairs_correlation(x, y), c, a.radius)
         elif ":" in v:          # taps:<unroll>
             look = lambda x, y, c, u=int(v.split(":")[1]): local_correlation_lookup(x, y, c, a.radius, method="taps",

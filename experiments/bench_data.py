@@ -3,14 +3,15 @@
     python experiments/bench_data.py            # 1M and 4M events at 480x640x15, 480x640 dataset
     python experiments/bench_data.py --quick    # smoke run: small sizes, few repeats
 
-Voxelisation: ``ematch_jax.voxel.voxel_grid`` jitted on device-resident padded inputs (after
-warm-up, median of repeats, wall and CPU time) for each backend: the numba CPU kernel (what
-``backend="auto"`` picks on a CPU; ``auto_backend`` says which) and both XLA scatter formulations;
-the default call from NumPy inputs (host transfer included: what the dataset does), and a plain
-NumPy ``np.add.at`` implementation of the same definition (``voxel_grid_numpy``), all in this run
-on uniformly random events (worst case for cache locality; real events cluster). Dataset: a small DSEC-format set written here with h5py
-(random events at ``--events-per-window`` per 100 ms, random flow PNGs), read through
-``DSECFlow`` from the raw event files and from caches written by ``build_cache`` (float32, float16).
+Voxelisation (after warm-up, median of repeats, wall and CPU time): the host numba function
+(``voxel_grid(..., backend="numba")`` on padded NumPy arrays: what ``backend="auto"`` runs for host
+inputs; ``auto_backend`` says which) and both XLA scatter formulations jitted on device-resident
+padded inputs; the default call from unpadded NumPy events (padding included: what the dataset
+does), and a plain NumPy ``np.add.at`` implementation of the same definition (``voxel_grid_numpy``),
+all in this run on uniformly random events (worst case for cache locality; real events cluster).
+Dataset: a small DSEC-format set written here with h5py (random events at ``--events-per-window``
+per 100 ms, random flow PNGs), read through ``DSECFlow`` from the raw event files and from caches
+written by ``build_cache`` (float32, float16).
 """
 from __future__ import annotations
 
@@ -55,7 +56,7 @@ def bench_voxels(n: int, *, height: int, width: int, bins: int, repeats: int, nu
     import jax
     import jax.numpy as jnp
 
-    from ematch_jax.voxel import pad_events, voxel_backend, voxel_grid, voxel_grid_numpy
+    from ematch_jax.data.voxel import pad_events, voxel_backend, voxel_grid, voxel_grid_numpy
 
     ev = random_events(n, height, width)
     pe = pad_events(ev)
@@ -63,40 +64,54 @@ def bench_voxels(n: int, *, height: int, width: int, bins: int, repeats: int, nu
     out = {"events": n, "capacity": int(len(pe["x"])), "grid": [height, width, bins],
            "auto_backend": voxel_backend()}
     ref = None
-    variants = [("numba", dict(backend="numba"))] if voxel_backend() == "numba" else []
-    variants += [("xla_packed", dict(backend="xla", method="packed")), ("xla_corners", dict(backend="xla", method="corners"))]
-    for name, opts in variants:
+    ms = {}
+    if voxel_backend() == "numba":  # the host function: NumPy in, NumPy out
+        host = lambda: voxel_grid(pe["x"], pe["y"], pe["t"], pe["p"], valid=pe["valid"], bins=bins,  # noqa: E731
+                                  height=height, width=width, backend="numba")
+        t_c = time.perf_counter()
+        ref = host()
+        out["numba_first_call_s"] = round(time.perf_counter() - t_c, 3)
+        dt = _median_time(host, repeats)
+        ms["numba"] = dt * 1e3
+        out["numba_host_ms"] = round(dt * 1e3, 2)
+        out["numba_host_Mev_s"] = round(n / dt / 1e6, 2)
+        out["numba_host_cpu_ms"] = round(_CPU["last"] * 1e3, 2)
+    for name, opts in (("xla_packed", dict(method="packed")), ("xla_corners", dict(method="corners"))):
         f = jax.jit(lambda x, y, t, p, m, opts=opts: voxel_grid(x, y, t, p, valid=m, bins=bins, height=height,
-                                                                 width=width, **opts))
+                                                                 width=width, backend="xla", **opts))
         args = (dev["x"], dev["y"], dev["t"], dev["p"], dev["valid"])
         t_c = time.perf_counter()
-        r = jax.block_until_ready(f(*args))
+        r = np.asarray(jax.block_until_ready(f(*args)))
         out[f"{name}_compile_s"] = round(time.perf_counter() - t_c, 3)
         jax.block_until_ready(f(*args))
         dt = _median_time(lambda: jax.block_until_ready(f(*args)), repeats)
+        ms[name] = dt * 1e3
         out[f"jax_{name}_ms"] = round(dt * 1e3, 2)
         out[f"jax_{name}_Mev_s"] = round(n / dt / 1e6, 2)
         out[f"jax_{name}_cpu_ms"] = round(_CPU["last"] * 1e3, 2)
-        ref = np.asarray(r) if ref is None else ref
-        out[f"{name}_max_diff_vs_{variants[0][0]}"] = float(np.abs(np.asarray(r) - ref).max())
-    # what DSECFlow does: NumPy events in, NumPy voxels out (padding and host<->device included)
+        ref = r if ref is None else ref
+        out[f"{name}_max_diff_vs_{next(iter(ms))}"] = float(np.abs(r - ref).max())
+    # what DSECFlow does: NumPy events in, NumPy voxels out (padding included)
     np.asarray(voxel_grid(pe["x"], pe["y"], pe["t"], pe["p"], valid=pe["valid"], bins=bins, height=height, width=width))
-    dt = _median_time(lambda: np.asarray(voxel_grid(**{k: v for k, v in pad_events(ev).items() if k != "valid"},
-                                                    valid=pad_events(ev)["valid"], bins=bins, height=height,
-                                                    width=width)), repeats)
-    out["jax_from_numpy_ms"] = round(dt * 1e3, 2)
-    out["jax_from_numpy_Mev_s"] = round(n / dt / 1e6, 2)
-    out["jax_from_numpy_cpu_ms"] = round(_CPU["last"] * 1e3, 2)
+    def from_numpy():
+        padded = pad_events(ev)
+        return np.asarray(voxel_grid(padded["x"], padded["y"], padded["t"], padded["p"], valid=padded["valid"],
+                                     bins=bins, height=height, width=width))
+
+    dt = _median_time(from_numpy, repeats)
+    out["from_numpy_ms"] = round(dt * 1e3, 2)
+    out["from_numpy_Mev_s"] = round(n / dt / 1e6, 2)
+    out["from_numpy_cpu_ms"] = round(_CPU["last"] * 1e3, 2)
     dt_np = _median_time(lambda: voxel_grid_numpy(ev["x"], ev["y"], ev["t"], ev["p"], bins=bins, height=height,
                                                   width=width), numpy_repeats)
     out["numpy_add_at_ms"] = round(dt_np * 1e3, 1)
     out["numpy_add_at_Mev_s"] = round(n / dt_np / 1e6, 2)
     out["numpy_add_at_cpu_ms"] = round(_CPU["last"] * 1e3, 1)
-    best = variants[0][0]
-    out[f"speedup_{best}_vs_numpy"] = round(dt_np / (out[f"jax_{best}_ms"] / 1e3), 1)
-    out[f"speedup_{best}_vs_xla_packed"] = round(out["jax_xla_packed_ms"] / out[f"jax_{best}_ms"], 2)
+    best = next(iter(ms))
+    out[f"speedup_{best}_vs_numpy"] = round(dt_np * 1e3 / ms[best], 1)
+    out[f"speedup_{best}_vs_xla_packed"] = round(ms["xla_packed"] / ms[best], 2)
     v_np = voxel_grid_numpy(ev["x"], ev["y"], ev["t"], ev["p"], bins=bins, height=height, width=width)
-    out["max_diff_vs_numpy"] = float(np.abs(ref - v_np).max())
+    out[f"{best}_max_diff_vs_numpy"] = float(np.abs(ref - v_np).max())
     return out
 
 
@@ -202,7 +217,7 @@ def main(argv=None) -> int:
     repeats = args.repeats or (3 if quick else 7)
     doc = {"benchmark": "data", "quick": quick, "load_average": list(os.getloadavg()), "device": str(jax.devices()[0]), "backend": jax.default_backend(),
            "cpu_count": os.cpu_count(), "platform": platform.platform(), "jax": jax.__version__,
-           "xla_flags": os.environ.get("XLA_FLAGS", ""), "target_Mev_s": 50, "voxels": []}
+           "xla_flags": os.environ.get("XLA_FLAGS", ""), "voxels": []}
     for n in events:
         doc["voxels"].append(bench_voxels(n, height=H, width=W, bins=B, repeats=repeats,
                                           numpy_repeats=1 if quick else 3))

@@ -1,6 +1,6 @@
 """The input gradients of the paper model's dense layers at its training shapes (288x384, batch 1: the
 attention's projections and FFN at 1/4 and 1/8 resolution, both views), ``dy @ w.T``: XLA's dot against
-the native kernel (``ematch_jax/native/dense.cc``, ``layers.dense_native(..., transpose=True)``); also
+the native kernel (``ematch_jax/kernels/native/dense.cc``, ``layers.dense_native(..., transpose=True)``); also
 the forward ``x @ w`` for reference. Prints JSON with milliseconds (median) and GFLOP/s.
 
     python experiments/bench_dense.py              # the shapes below, 7 repeats
@@ -8,7 +8,6 @@ the forward ``x @ w`` for reference. Prints JSON with milliseconds (median) and 
 """
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 from pathlib import Path
@@ -24,19 +23,16 @@ QUICK = [(500, 32, 48), (100, 64, 16)]
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--repeats", type=int, default=7)
-    ap.add_argument("--quick", action="store_true")
-    args = ap.parse_args(argv)
+    args = _bench.micro_args(__doc__, argv)
 
     import jax
     import jax.numpy as jnp
     import numpy as np
 
-    from ematch_jax import native
-    from ematch_jax.model import layers
+    from ematch_jax.kernels.conv import dense_native
 
-    repeats = 2 if args.quick else args.repeats
+    reason, isa = _bench.kernels_here()
+    repeats = args.repeats
     rows = []
     rng = np.random.default_rng(0)
     for n, ci, co in (QUICK if args.quick else SHAPES):
@@ -47,19 +43,18 @@ def main(argv=None) -> int:
         row = {"shape": f"{n} x {ci} -> {co}", "gflop": round(flops / 1e9, 6),
                "xla_input_grad_ms": round(_bench.timed(jax.jit(lambda dy, w: dy @ w.T), (dy, w), repeats), 2),
                "xla_forward_ms": round(_bench.timed(jax.jit(lambda x, w: x @ w), (x, w), repeats), 2)}
-        if native.available():
-            grad = jax.jit(lambda dy, w: layers.dense_native(dy, w, transpose=True))
-            fwd = jax.jit(lambda x, w: layers.dense_native(x, w))
+        if reason is None:
+            grad = jax.jit(lambda dy, w: dense_native(dy, w, transpose=True, isa=isa))
+            fwd = jax.jit(lambda x, w: dense_native(x, w, isa=isa))
             row["native_input_grad_ms"] = round(_bench.timed(grad, (dy, w), repeats), 2)
             row["native_forward_ms"] = round(_bench.timed(fwd, (x, w), repeats), 2)
             row["native_input_grad_gflops_per_s"] = round(flops / row["native_input_grad_ms"] / 1e6, 1)
             row["native_input_grad_speedup"] = round(row["xla_input_grad_ms"] / row["native_input_grad_ms"], 2)
         rows.append(row)
         print(json.dumps(row), file=sys.stderr, flush=True)
-    out = {"benchmark": "dense", "jax": jax.__version__, "native_available": native.available(),
-           "native_unavailable_reason": native.unavailable_reason(), "repeats": repeats, "shapes": rows}
-    print(json.dumps(out, indent=2))
-    return 0
+    out = {"benchmark": "dense", "jax": jax.__version__, "native_available": reason is None,
+           "native_unavailable_reason": reason, "native_instruction_set": isa, "repeats": repeats, "shapes": rows}
+    return _bench.emit(out)
 
 
 if __name__ == "__main__":

@@ -1,4 +1,4 @@
-"""Speed and XLA temporary memory of the softmax matchers (``ematch_jax.matching``).
+"""Speed and XLA temporary memory of the softmax matchers (``ematch_jax.model.matching``).
 
 Prints one JSON object per line. Defaults: global matchers at 1/8 of 480x640 (60x80), local ones at
 1/4 (120x160), C = 128, radius 4; ``--chunk`` adds chunked runs of the global matchers.
@@ -20,7 +20,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from ematch_jax.matching import get_matcher  # noqa: E402
+from ematch_jax.model.matching import get_matcher  # noqa: E402
 
 
 from _bench import temp_mib  # noqa: E402

@@ -19,12 +19,11 @@ machine. ``time_over_flops_over_start_peak`` is that once-at-the-start figure, k
     python experiments/bench_model.py                    # full size (480x640), both tasks
     python experiments/bench_model.py --quick            # small smoke run (64x96, 2 repeats)
 
-Target of issue 3: inference within 1.4x of FLOPs / peak (about 7 s at 480x640 on 2 CPU cores).
+``experiments/benchmarks.py`` compares it with XLA's ops and the release, interleaved, for the performance page.
 """
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import resource
@@ -65,6 +64,19 @@ def random_params(cfg, seed: int = 0) -> dict:
     return fill(target)
 
 
+def random_voxels(batch: int, height: int, width: int, bins: int, seed: int = 0):
+    """Two float32 voxel grids ``(batch, height, width, bins)``: N(0, 1) with 70% zeros (voxel grids are
+    mostly empty)."""
+    import numpy as np
+
+    rng = np.random.default_rng(seed)
+    v0 = rng.standard_normal((batch, height, width, bins)).astype(np.float32)
+    v1 = rng.standard_normal((batch, height, width, bins)).astype(np.float32)
+    v0[rng.random(v0.shape) < 0.7] = 0.0
+    v1[rng.random(v1.shape) < 0.7] = 0.0
+    return v0, v1
+
+
 def _cost(compiled) -> dict:
     try:
         ca = compiled.cost_analysis()
@@ -94,12 +106,14 @@ def _memory(compiled) -> dict:
 
 
 def _lowered(predictor, shape: tuple, task: str, train: bool):
-    """The predictor's forward for ``shape``, lowered (not compiled)."""
+    """The predictor's forward for ``shape`` with the model rebuilt on ``Ops()`` (plain XLA), lowered (not
+    compiled): what ``_bench.loop_free_flops`` counts."""
     import jax
+    from flax import nnx
 
-    from ematch_jax.model import forward
+    from ematch_jax.model import EMatch, Ops, forward
 
-    graphdef = predictor._graphdef
+    graphdef, _ = nnx.split(nnx.eval_shape(lambda: EMatch(predictor.cfg, ops=Ops(), rngs=nnx.Rngs(0))))
     spec = jax.ShapeDtypeStruct(tuple(shape), predictor.dtype)
     with predictor._scope():
         return jax.jit(lambda p, a, b: forward(graphdef, p, a, b, task=task, train=train)).lower(
@@ -120,6 +134,8 @@ def main(argv=None) -> int:
     p.add_argument("--matmul-n", type=int, default=2048, help="size of the matmul peak measurement")
     p.add_argument("--train", action="store_true", help="time training-mode forward (all predictions) instead")
     p.add_argument("--quick", action="store_true", help="smoke run: 64x96, 2 repeats, 512 matmul")
+    p.add_argument("--ops", choices=("auto", "cpu", "xla"), default="auto",
+                   help="the model's operations (ematch_jax.kernels.resolve_ops; default auto)")
     p.add_argument("--out", help="also write the JSON here")
     p.add_argument("--profile", metavar="DIR",
                    help="also run each task once under jax.profiler.trace into DIR and report time per stage")
@@ -128,19 +144,22 @@ def main(argv=None) -> int:
         args.height, args.width, args.repeats, args.matmul_n = 64, 96, 2, 512
 
     import jax
-    import numpy as np
 
-    from ematch_jax.checkpoint import build_model, count_params
-    from ematch_jax.inference import Predictor
+    from ematch_jax.io.model_dir import build_model
+    from ematch_jax.model import count_params
+    from ematch_jax.eval.predictor import Predictor
+
+    from ematch_jax.kernels import resolve_ops
 
     t0 = time.perf_counter()
+    ops = resolve_ops(args.ops)
     if args.checkpoint:
-        predictor = Predictor.from_checkpoint(args.checkpoint)
+        predictor = Predictor.from_checkpoint(args.checkpoint, ops=ops)
     else:
         from ematch_jax.model import get_config
 
         cfg = get_config(args.preset, compat=args.compat)
-        predictor = Predictor(build_model(cfg, random_params(cfg)), cfg)
+        predictor = Predictor(build_model(cfg, random_params(cfg), ops=ops), cfg)
     cfg = predictor.cfg
     setup_s = time.perf_counter() - t0
 
@@ -151,11 +170,7 @@ def main(argv=None) -> int:
     stride = cfg.stride
     h = -(-args.height // stride) * stride
     w = -(-args.width // stride) * stride
-    rng = np.random.default_rng(0)
-    v0 = rng.standard_normal((args.batch, h, w, cfg.bins)).astype(np.float32)
-    v1 = rng.standard_normal((args.batch, h, w, cfg.bins)).astype(np.float32)
-    v0[rng.random(v0.shape) < 0.7] = 0.0  # voxel grids are mostly empty
-    v1[rng.random(v1.shape) < 0.7] = 0.0
+    v0, v1 = random_voxels(args.batch, h, w, cfg.bins)
 
     results = {}
     for task in [t.strip() for t in args.tasks.split(",") if t.strip()]:
@@ -212,6 +227,7 @@ def main(argv=None) -> int:
         "repeats": args.repeats,
         "matmul_fp32": peak,
         "tasks": results,
+        "ops": predictor.model.ops.describe(),
         "peak_rss_mib": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
         "setup_s": round(setup_s, 2),
         "environment": {
@@ -220,18 +236,10 @@ def main(argv=None) -> int:
             "affinity": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
             "xla_flags": os.environ.get("XLA_FLAGS", ""), "python": platform.python_version(),
             "machine": platform.machine(),
-            "host_malloc_kept": _bench.keep_freed_memory(),  # ematch_jax.host_memory
+            "host_malloc_kept": _bench.keep_freed_memory(),  # ematch_jax.kernels.host_memory
         },
-        "targets": {"issue": "time_over_flops_over_peak <= 1.4 (about 7 s at 480x640 on 2 cores); the peak is "
-                             "probed either side of each timed run",
-                    "release_cpu_s_issue": {"flow": 43.6, "disparity": 20.4},
-                    "note": "release figures from another machine of this type; measure it here with bench_release.py"},
     }
-    text = json.dumps(out, indent=2)
-    print(text)
-    if args.out:
-        Path(args.out).write_text(text + "\n")
-    return 0
+    return _bench.emit(out, args.out)
 
 
 if __name__ == "__main__":

@@ -17,9 +17,8 @@ at the start and before and after every timed step, so ``flops / peak`` is the s
 machine would need at its matmul speed of that minute (``step_over_flops_bound``: the median over
 the steps of each step against the mean of the two probes either side of it; this machine's speed
 drifts by tens of percent within minutes).
-Targets (issue 4): at most half of the release's 17.8 s (flow) / 24.3 s (disparity) per step on the 2-core CPU.
-Those release figures come from another machine of this type; this machine's speed varies a lot from hour
-to hour, so measure the release in the same session (``bench_release.py --mode train``) and compare that.
+To compare with the release, measure it in the same session (``bench_release.py --mode train``), or run
+``experiments/benchmarks.py``, which interleaves both with XLA's ops for the performance page.
 """
 from __future__ import annotations
 
@@ -34,8 +33,6 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import _bench  # noqa: E402  (this folder)
-
-RELEASE_SECONDS = {"flow": 17.8, "disparity": 24.3}
 
 
 def _cost(compiled) -> float | None:
@@ -62,10 +59,10 @@ def _memory(compiled) -> dict | None:
     return out
 
 
-def bench_task(task: str, preset: str, height: int, width: int, batch: int, repeats: int, overrides: dict,
-               profile_dir: str | None = None, probe=None) -> dict:
-    """One task's step: compile, one untimed step, ``repeats`` timed steps with ``probe()`` (a
-    ``_bench.matmul_probe``) before the first and after each, FLOPs, memory and an optional profile."""
+def prepare_step(task: str, preset: str, height: int, width: int, batch: int, overrides: dict, ops=None) -> dict:
+    """One task's train step, compiled, with its state and a random batch: ``{"compiled", "state", "batch",
+    "step", "mesh", "params", "cfg", "compile_s"}``. ``compiled(state, batch, None)`` donates ``state``.
+    ``ops``: the model's ``ematch_jax.model.Ops`` (None: ``EMatch``'s default)."""
     import jax
     import numpy as np
 
@@ -77,7 +74,7 @@ def bench_task(task: str, preset: str, height: int, width: int, batch: int, repe
     from ematch_jax.train.trainer import init_model
 
     cfg = get_config(preset, tasks=(task,), **overrides)
-    graphdef, params = init_model(cfg, 0)
+    graphdef, params = init_model(cfg, 0, ops)
     sched = onecycle_schedule(410_000, 3e-4, pct_start=0.01)
     tx = make_optimizer(sched)
     step = make_train_step(graphdef, tx, updates=(task,), schedule=sched)
@@ -94,7 +91,21 @@ def bench_task(task: str, preset: str, height: int, width: int, batch: int, repe
     b = put_batch(b, mesh)
     t = time.perf_counter()
     compiled = jitted.lower(state, b, None).compile()
-    compile_s = time.perf_counter() - t
+    return {"compiled": compiled, "state": state, "batch": b, "step": step, "mesh": mesh, "params": params,
+            "cfg": cfg, "compile_s": time.perf_counter() - t}
+
+
+def bench_task(task: str, preset: str, height: int, width: int, batch: int, repeats: int, overrides: dict,
+               profile_dir: str | None = None, probe=None, ops=None) -> dict:
+    """One task's step: compile, one untimed step, ``repeats`` timed steps with ``probe()`` (a
+    ``_bench.matmul_probe``) before the first and after each, FLOPs, memory and an optional profile."""
+    import jax
+
+    from ematch_jax.train.step import jit_train_step
+
+    prep = prepare_step(task, preset, height, width, batch, overrides, ops=ops)
+    compiled, state, b, step, mesh, params = (prep[k] for k in ("compiled", "state", "batch", "step", "mesh", "params"))
+    compile_s = prep["compile_s"]
     probe = probe or _bench.matmul_probe()
     times, faults, sys_s, user_s, steal, probes = [], [], [], [], [], []
     for i in range(repeats + 1):
@@ -116,8 +127,15 @@ def bench_task(task: str, preset: str, height: int, width: int, batch: int, repe
     timed = {"times_s": times[1:], "probes_flops_per_s": probes,
              "peak_around_run_flops_per_s": _bench.peaks_around(probes)}
     compiled_flops = _cost(compiled)
-    # a new function, so that the FLOP count's program is traced afresh under loop_free_flops' settings
-    fresh, _ = jit_train_step(lambda *a: step(*a), mesh, state)
+    # the same step on the model's Ops() form (no custom calls, no query loops): what loop_free_flops counts
+    from flax import nnx
+
+    from ematch_jax.model import EMatch, Ops
+    from ematch_jax.train.step import make_train_step
+
+    xla_graphdef, _ = nnx.split(nnx.eval_shape(lambda: EMatch(prep["cfg"], ops=Ops(), rngs=nnx.Rngs(0))))
+    xla_step = make_train_step(xla_graphdef, step.tx, updates=(task,))
+    fresh, _ = jit_train_step(xla_step, mesh, state)
     flops = _bench.loop_free_flops(lambda: fresh.lower(state, b, None)) or compiled_flops
     profile = None
     if profile_dir:
@@ -144,7 +162,6 @@ def bench_task(task: str, preset: str, height: int, width: int, batch: int, repe
         "memory_analysis": _memory(compiled),
         "loss": float(m[f"{task}/loss"]),
         "profile": profile,
-        "release_step_s_issue": RELEASE_SECONDS[task] if preset == "paper" and (height, width, batch) == (288, 384, 1) else None,
         "matmul_gflops_per_s_around_steps": [round(x / 1e9, 1) for x in timed["peak_around_run_flops_per_s"]],
     }
     if flops and repeats > 0:
@@ -168,6 +185,8 @@ def main(argv=None) -> int:
     ap.add_argument("--profile", metavar="DIR",
                     help="also run one step under jax.profiler.trace into DIR and report op time per model stage")
     ap.add_argument("--quick", action="store_true", help="smoke test: tiny model, 64x64, 1 repeat")
+    ap.add_argument("--ops", choices=("auto", "cpu", "xla"), default="auto",
+                    help="the model's operations (ematch_jax.kernels.resolve_ops; default auto)")
     args = ap.parse_args(argv)
     if args.quick:
         args.preset, args.height, args.width, args.repeats = "tiny", 64, 64, 1
@@ -179,6 +198,9 @@ def main(argv=None) -> int:
         overrides[k.removeprefix("model.")] = parse_value(v)
     import jax
 
+    from ematch_jax.kernels import resolve_ops
+
+    ops = resolve_ops(args.ops)
     probe = _bench.matmul_probe()  # fp32 2048^2 @ 2048^2, median of 3: the machine's FLOP/s now
     peak = probe()
     out = {
@@ -189,18 +211,16 @@ def main(argv=None) -> int:
         "preset": args.preset,
         "input": [args.batch, args.height, args.width],
         "overrides": overrides,
-        "host_malloc_kept": _bench.keep_freed_memory(),  # ematch_jax.host_memory
+        "ops": ops.describe(),
+        "host_malloc_kept": _bench.keep_freed_memory(),  # ematch_jax.kernels.host_memory
         "matmul_fp32_flops_per_s": peak,  # at the start; each task also probes around every timed step
         "tasks": {},
     }
     for task in args.tasks.split(","):
         r = bench_task(task, args.preset, args.height, args.width, args.batch, args.repeats, overrides, args.profile,
-                       probe)
+                       probe, ops=ops)
         if r["flops"]:
             r["step_over_flops_bound_start_peak"] = r["step_s_median"] / (r["flops"] / peak)
-        if r["release_step_s_issue"]:  # the issue's figures, measured on another machine of this type
-            r["speedup_vs_release_issue"] = r["release_step_s_issue"] / r["step_s_median"]
-            r["target_met_vs_issue_figures"] = r["step_s_median"] <= 0.5 * r["release_step_s_issue"]
         out["tasks"][task] = r
     out["peak_rss_bytes"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
     print(json.dumps(out, indent=2))

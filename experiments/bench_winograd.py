@@ -1,5 +1,5 @@
 """The paper model's 3x3 stride-1 convolutions at its training shapes (288x384, batch 1), direct against
-Winograd F(2x2, 3x3) (``ematch_jax/winograd.py``); prints JSON with milliseconds (medians of interleaved
+Winograd F(2x2, 3x3) (``ematch_jax/kernels/winograd.py``); prints JSON with milliseconds (medians of interleaved
 rounds) and which of them the layers choose (``winograd.pays``).
 
     python experiments/bench_winograd.py              # the shapes below, 7 rounds
@@ -7,15 +7,14 @@ rounds) and which of them the layers choose (``winograd.pays``).
 
 Per shape: the forward (XLA's convolution against Winograd), the input gradient (XLA's transposed
 convolution against the Winograd convolution of ``dy`` with the turned kernel), the kernel gradient (the
-native direct kernel, ``ematch_jax/native/conv_weight_grad.cc``, against ``G^T (V^T dM) G``), and the
-whole reverse pass (forward and both gradients) of ``layers.conv_general_dilated`` with
-``layers.WINOGRAD`` off and on. Each round times every variant once, in turn, so that a change of the
+native direct kernel, ``ematch_jax/kernels/native/conv_weight_grad.cc``, against ``G^T (V^T dM) G``), and the
+whole reverse pass (forward and both gradients) of two ``CpuConv`` ops, built with
+``CpuOptions(winograd=False)`` and ``CpuOptions(winograd=True, thresholds 0)``. Each round times every variant once, in turn, so that a change of the
 machine's speed within the run falls on all of them. The shapes: the TRN's at 1/2 (2x144x192) and 1/4
 (2x72x96) resolution, the refinement's (1x72x96 and 1x36x48) and the upsampler's 130 -> 256.
 """
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import time
@@ -39,24 +38,24 @@ QUICK = [(1, 16, 24, 32, 32)]
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--rounds", type=int, default=7)
-    ap.add_argument("--quick", action="store_true")
-    args = ap.parse_args(argv)
+    args = _bench.micro_args(__doc__, argv, name="rounds")
 
     import jax
     import jax.numpy as jnp
     import numpy as np
 
-    from ematch_jax import native, winograd
-    from ematch_jax.model import conv_weight_grad_cpu as cw
-    from ematch_jax.model import layers
+    from ematch_jax.kernels import CpuOptions, winograd
+    from ematch_jax.kernels import weight_grad as cw
+    from ematch_jax.kernels.conv import CpuConv
 
-    if not winograd.available():
-        print(json.dumps({"benchmark": "winograd", "skipped": f"native kernels unavailable: "
-                                                             f"{cw.unavailable_reason()}"}))
-        return 0
-    rounds = 2 if args.quick else args.rounds
+    reason, isa = _bench.kernels_here()
+    if reason:
+        return _bench.emit({"benchmark": "winograd", "skipped": f"native kernels unavailable: {reason}"})
+    options = CpuOptions(isa=isa)
+    everywhere = CpuOptions(isa=isa, winograd_min_pixels=0, winograd_min_channels=0, winograd_weight_grad_min_pixels=0,
+                            winograd_weight_grad_min_channels=0)
+    convs = {False: CpuConv(CpuOptions(isa=isa, winograd=False)), True: CpuConv(everywhere)}
+    rounds = args.rounds
     dn = ("NHWC", "HWIO", "NHWC")
     pad = ((1, 1), (1, 1))
     rows = []
@@ -70,26 +69,27 @@ def main(argv=None) -> int:
             return jax.lax.conv_general_dilated(x, k, (1, 1), pad, dimension_numbers=dn)
 
         def layer_vjp(enabled):
+            op = convs[enabled]
+
             def run(x, k, dy):
-                previous, layers.WINOGRAD = layers.WINOGRAD, enabled
-                try:
-                    conv = lambda a, b: layers.conv_general_dilated(  # noqa: E731
-                        a, b, (1, 1), pad, dimension_numbers=jax.lax.conv_dimension_numbers(a.shape, b.shape, dn))
-                    y, vjp = jax.vjp(conv, x, k)
-                    return (y, *vjp(dy))
-                finally:
-                    layers.WINOGRAD = previous
+                conv = lambda a, b: op(  # noqa: E731
+                    a, b, (1, 1), pad, dimension_numbers=jax.lax.conv_dimension_numbers(a.shape, b.shape, dn))
+                y, vjp = jax.vjp(conv, x, k)
+                return (y, *vjp(dy))
             return jax.jit(run).lower(x, k, dy).compile()
 
         turned = jnp.transpose(k[::-1, ::-1], (0, 1, 3, 2))
         variants = {
             "forward_direct": (jax.jit(direct), (x, k)),
-            "forward_winograd": (jax.jit(lambda x, k: winograd.conv3x3(x, k)), (x, k)),
+            "forward_winograd": (jax.jit(lambda x, k: winograd.conv3x3(x, k, None, True, True, options)), (x, k)),
             "input_grad_direct": (jax.jit(lambda k, dy: jax.vjp(lambda a: direct(a, k), x)[1](dy)[0]), (k, dy)),
-            "input_grad_winograd": (jax.jit(lambda t, dy: winograd.conv3x3(dy, t)), (turned, dy)),
-            "kernel_grad_direct": (jax.jit(lambda x, dy: cw.conv_weight_grad(x, dy, (3, 3), (1, 1), pad)), (x, dy)),
-            "kernel_grad_winograd": (jax.jit(lambda x, dy: winograd.kernel_transform_transpose(jnp.einsum(
-                "ktc,kto->kco", winograd.input_transform(x), winograd.output_transform_transpose(dy)))), (x, dy)),
+            "input_grad_winograd": (jax.jit(lambda t, dy: winograd.conv3x3(dy, t, None, True, True, options)),
+                                    (turned, dy)),
+            "kernel_grad_direct": (jax.jit(lambda x, dy: cw.conv_weight_grad(x, dy, (3, 3), (1, 1), pad, isa=isa)),
+                                   (x, dy)),
+            "kernel_grad_winograd": (jax.jit(lambda x, dy: winograd.kernel_transform_transpose(cw.matmul_tn(
+                winograd.input_transform(x, isa=isa), winograd.output_transform_transpose(dy, isa=isa), isa=isa))),
+                                     (x, dy)),
             "layer_vjp_direct": (layer_vjp(False), (x, k, dy)),
             "layer_vjp_winograd": (layer_vjp(True), (x, k, dy)),
         }
@@ -106,15 +106,14 @@ def main(argv=None) -> int:
         row.update({f"{name}_ms": round(1e3 * float(np.median(t)), 2) for name, t in times.items()})
         for part in ("forward", "input_grad", "kernel_grad", "layer_vjp"):
             row[f"{part}_speedup"] = round(row[f"{part}_direct_ms"] / row[f"{part}_winograd_ms"], 2)
-        fwd, kgrad = winograd.pays(x.shape, k.shape)
-        row["layers_choose"] = {"forward_and_input_grad": "winograd" if fwd else "direct",
+        fwd, kgrad = winograd.pays(x.shape, k.shape, options)
+        row["cpu_ops_choose"] = {"forward_and_input_grad": "winograd" if fwd else "direct",
                                 "kernel_grad": "winograd" if kgrad else "direct"}
         rows.append(row)
         print(json.dumps(row), file=sys.stderr, flush=True)
     out = {"benchmark": "winograd", "jax": jax.__version__, "rounds": rounds,
-           "native_instruction_set": native.loaded_instruction_set(), "shapes": rows}
-    print(json.dumps(out, indent=2))
-    return 0
+           "native_instruction_set": isa, "shapes": rows}
+    return _bench.emit(out)
 
 
 if __name__ == "__main__":

@@ -1,7 +1,7 @@
 """Generalisation study (paper Figure 9): checkpoints on sparser event inputs than they were trained on.
 
 Conditions, applied to the *raw* events of every input window before voxelisation
-(``ematch_jax.voxel``'s transforms):
+(``ematch_jax.data.voxel``'s transforms):
 
 - ``original``: the window as read (re-voxelised from raw events by the same wrapper, so it also checks
   that the wrapper reproduces the reader's voxels);
@@ -39,7 +39,7 @@ CONDITIONS = ("original", "dt/10", "1/16 events")
 
 def condition_transform(name: str, dt_us: int = 100_000) -> Callable:
     """``transform(events, t_end_us) -> events`` of a condition name (see the module docstring)."""
-    from ematch_jax.voxel import shorten_window, subsample_events
+    from ematch_jax.data.voxel import shorten_window, subsample_events
 
     if name == "original":
         return lambda ev, t_end: ev
@@ -87,8 +87,8 @@ class EventTransformDataset:
 
 def run_study(data: str, checkpoints: dict[str, str], *, split: str = "val", tasks=None,
               conditions=CONDITIONS, max_samples: int | None = None, progress: bool = True, log=print) -> dict:
-    from ematch_jax.data.dsec import DSECDisparity, DSECFlow
-    from ematch_jax.evaluation import checkpoint_predictor, evaluate
+    from ematch_jax.data.dsec import dataset_class
+    from ematch_jax.eval.evaluation import checkpoint_predictor, evaluate
 
     doc: dict = {"data": str(data), "split": split, "max_samples": max_samples, "conditions": list(conditions),
                  "checkpoints": dict(checkpoints), "results": []}
@@ -107,7 +107,7 @@ def run_study(data: str, checkpoints: dict[str, str], *, split: str = "val", tas
                 continue
             bins = int(getattr(cfg, "bins", 15))
             if (task, bins) not in datasets:
-                cls = DSECFlow if task == "flow" else DSECDisparity
+                cls = dataset_class(task)
                 datasets[(task, bins)] = cls(data, split, bins=bins)
             base = datasets[(task, bins)]
             for cond in conditions:

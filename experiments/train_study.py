@@ -1,12 +1,12 @@
 """Evidence that training works: single-task, unified and cross-task tiny models on synthetic data.
 
-    nice -n 19 python experiments/train_study.py --out runs/train_study     # 44 min on 2 shared CPU cores
+    nice -n 19 python experiments/train_study.py --out runs/train_study     # 250 updates per task and run
     python experiments/train_study.py --out /tmp/ts --steps 4 --val-every 2     # smoke run
 
-Data and training settings are the demo's (``ematch_jax.commands.demo``): its synthetic set (the
+Data and training settings are the demo's (``ematch_jax.cli.demo``): its synthetic set (the
 defaults of ``ematch-jax demo``: 5 sequences of 192x256, one held out; or ``--data DIR``), cached
-as voxels, and its settings on top of the ``tiny`` recipe (:data:`~ematch_jax.commands.demo.TRAIN_SETTINGS`:
-crops of the full sensor width, :func:`~ematch_jax.commands.demo.train_crop`, batch 2, lr 8e-4).
+as voxels, and its settings on top of the ``tiny`` recipe (:data:`~ematch_jax.cli.demo.TRAIN_SETTINGS`:
+crops of the full sensor width, :func:`~ematch_jax.cli.demo.train_crop`, batch 2, lr 8e-4).
 Full-width crops matter for disparity: the global 1-D matcher's softmax runs over the whole row, so a
 model trained on half-width crops overestimates disparity on the full frames it is validated on.
 ``--set key=value`` overrides any training setting for every run.
@@ -19,7 +19,7 @@ Runs (equal budgets: every run makes ``--steps`` updates per trained task):
   attention and upsampler restored; fresh flow head); ``cross-disparity``: the converse.
 
 Each run validates every ``--val-every`` steps on the held-out synthetic sequences (pooled EPE / MAE,
-``ematch_jax.metrics``). Writes ``results.json``, ``results.md`` (final and first-validation numbers,
+``ematch_jax.eval.metrics``). Writes ``results.json``, ``results.md`` (final and first-validation numbers,
 and whether unified >= single and cross-task init converges faster) and ``curves.png`` (training loss
 and validation curves). The same validation samples give the trivial baselines: zero flow, zero
 disparity and the best constant disparity (the median of the evaluated pixels' ground truth, the
@@ -60,7 +60,7 @@ def baselines(data: Path, cache_dir: str | None, max_samples: int | None) -> dic
     ``val`` split): ``{"flow": {"zero": EPE}, "disparity": {"zero": MAE, "best constant": MAE,
     "best constant px": the constant}}`` (pooled, px)."""
     from ematch_jax.data.dsec import DSECDisparity, DSECFlow
-    from ematch_jax.evaluation import (best_constant_disparity, constant_disparity_predictor, evaluate,
+    from ematch_jax.eval.evaluation import (best_constant_disparity, constant_disparity_predictor, evaluate,
                                        zero_flow_predictor)
 
     def score(predict, ds, task):
@@ -81,7 +81,7 @@ def baselines(data: Path, cache_dir: str | None, max_samples: int | None) -> dic
 def demo_data_defaults() -> dict:
     """The demo's synthetic-data defaults (``sequences``, ``height``, ``width``, ``duration_s``, ``seed``),
     read from ``ematch-jax demo``'s own argument parser."""
-    from ematch_jax.commands import demo
+    from ematch_jax.cli import demo
 
     p = argparse.ArgumentParser(add_help=False)
     demo.add_arguments(p)
@@ -91,7 +91,7 @@ def demo_data_defaults() -> dict:
 
 def training_settings(data: Path, overrides: list[str]) -> list[str]:
     """The demo's ``--set`` items for ``data``'s sensor size (full-width crop, batch, lr), then ``overrides``."""
-    from ematch_jax.commands.demo import TRAIN_SETTINGS, train_crop
+    from ematch_jax.cli.demo import TRAIN_SETTINGS, train_crop
     from ematch_jax.data.dsec import DSECFlow
 
     height, width = DSECFlow(data, "train").frame_size()

@@ -63,7 +63,7 @@ def fresh_tiny_params(cfg, seed=0):
 @pytest.fixture(scope="module")
 def tiny_model_dir(tmp_path_factory):
     """A model directory of a freshly initialised tiny model (one attention block)."""
-    from ematch_jax.checkpoint import save_model
+    from ematch_jax.io.model_dir import save_model
     from ematch_jax.model import get_config
 
     cfg = get_config("tiny", num_blocks=1)
@@ -73,15 +73,15 @@ def tiny_model_dir(tmp_path_factory):
 @pytest.fixture(scope="module")
 def cached_predictors():
     """``Predictor.from_checkpoint`` memoised per path for one test module, so each (task, shape) compiles once."""
-    from ematch_jax.inference import Predictor
+    from ematch_jax.eval.predictor import Predictor
 
     real = Predictor.from_checkpoint.__func__
     cache = {}
 
-    def from_checkpoint(cls, path, x64=False):
-        key = (str(path), bool(x64))
+    def from_checkpoint(cls, path, x64=False, *, ops=None):
+        key = (str(path), bool(x64), ops)
         if key not in cache:
-            cache[key] = real(cls, path, x64=x64)
+            cache[key] = real(cls, path, x64=x64, ops=ops)
         return cache[key]
 
     mp = pytest.MonkeyPatch()
@@ -90,15 +90,29 @@ def cached_predictors():
     mp.undo()
 
 
-def need_native_kernels():
-    """Skip unless the native CPU kernels (``ematch_jax.native``) run here; under ``CI=true`` on an x86-64
-    machine with AVX-512F or AVX2 + FMA (CI's, with g++), fail instead: there they must build."""
-    from ematch_jax import native
+def need_native_kernels(options=None):
+    """Skip unless ``ematch_jax.kernels.cpu_ops(options)`` runs here (the native CPU kernels build and load);
+    under ``CI=true`` on an x86-64 machine with AVX-512F or AVX2 + FMA (CI's, with g++), fail instead: there
+    they must build. Returns the instruction set ``options.isa`` resolves to here."""
+    from ematch_jax.kernels import CpuOptions, cpu_ops_unavailable_reason, native
 
-    if native.available():
-        return
-    reason = f"native CPU kernels unavailable: {native.unavailable_reason()}"
-    if (os.environ.get("CI", "").lower() == "true" and native._supported_cpu()
-            and os.environ.get("EMATCH_JAX_NATIVE", "1") != "0"):
+    options = CpuOptions() if options is None else options
+    reason = cpu_ops_unavailable_reason(options)
+    if reason is None:
+        return native.instruction_set(options.isa)
+    reason = f"native CPU kernels unavailable: {reason}"
+    if os.environ.get("CI", "").lower() == "true" and native.instruction_set(options.isa) is not None:
         pytest.fail(reason)
     pytest.skip(reason)
+
+
+def need_cv2():
+    """``cv2`` (OpenCV, in the test extra), or skip saying how to install it; under ``CI=true`` fail instead."""
+    try:
+        import cv2
+    except ImportError as e:
+        reason = f"needs OpenCV (pip install -e '.[test]'): {e}"
+        if os.environ.get("CI", "").lower() == "true":
+            pytest.fail(reason)
+        pytest.skip(reason)
+    return cv2

@@ -14,7 +14,7 @@ def random_params(cfg, seed: int = 0) -> dict:
     shapes from ``nnx.eval_shape``, values ~ N(0, 1/fan_in), norm scales 1, biases small."""
     from flax import nnx
 
-    from ematch_jax.checkpoint import flatten_params
+    from ematch_jax.io.model_dir import flatten_params
     from ematch_jax.model import EMatch
 
     abstract = nnx.eval_shape(lambda: EMatch(cfg, rngs=nnx.Rngs(0)))
@@ -41,7 +41,7 @@ def random_params(cfg, seed: int = 0) -> dict:
 
 
 def random_model(cfg, seed: int = 0):
-    from ematch_jax.checkpoint import build_model
+    from ematch_jax.io.model_dir import build_model
 
     return build_model(cfg, random_params(cfg, seed))
 
@@ -55,7 +55,7 @@ def tiny():
 
 
 def _flat_np(tree):
-    from ematch_jax.checkpoint import flatten_params
+    from ematch_jax.io.model_dir import flatten_params
 
     return {k: np.asarray(v) for k, v in flatten_params(tree).items()}
 
@@ -63,7 +63,8 @@ def _flat_np(tree):
 def test_round_trip(tmp_path, tiny):
     from flax import nnx
 
-    from ematch_jax.checkpoint import count_params, is_model_directory, load_model, load_params, read_config, save_model
+    from ematch_jax.io.model_dir import is_model_directory, load_model, load_params, read_config, save_model
+    from ematch_jax.model import count_params
 
     cfg, params = tiny
     d = save_model(tmp_path / "m", cfg, params, {"source": tmp_path / "x.pth", "step": np.int64(7)})
@@ -98,7 +99,7 @@ def test_float64_load(tmp_path, tiny):
     import jax
     from flax import nnx
 
-    from ematch_jax.checkpoint import load_model, save_model
+    from ematch_jax.io.model_dir import load_model, save_model
 
     cfg, params = tiny
     d = save_model(tmp_path / "m", cfg, params)
@@ -109,7 +110,7 @@ def test_float64_load(tmp_path, tiny):
 
 
 def test_refuses_to_clobber_other_folders_and_bad_params(tmp_path, tiny):
-    from ematch_jax.checkpoint import save_model
+    from ematch_jax.io.model_dir import save_model
 
     cfg, params = tiny
     other = tmp_path / "notes"
@@ -133,7 +134,7 @@ def test_refuses_to_clobber_other_folders_and_bad_params(tmp_path, tiny):
 
 
 def test_load_errors(tmp_path, tiny):
-    from ematch_jax.checkpoint import load_model, save_model
+    from ematch_jax.io.model_dir import load_model, save_model
     from ematch_jax.model import get_config
 
     cfg, params = tiny

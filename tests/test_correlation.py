@@ -8,10 +8,10 @@ from jax.test_util import check_grads
 
 from conftest import need_native_kernels
 
-from ematch_jax import correlation as corr_mod
-from ematch_jax import native
-from ematch_jax.correlation import METHODS, all_pairs_correlation, local_correlation_lookup, lookup_from_volume
-from ematch_jax.warp import bilinear_sample
+from ematch_jax.kernels import CpuOptions, cpu_ops, native
+from ematch_jax.kernels.correlation import MAX_CHANNELS, CpuCorrelation, native_window_dots
+from ematch_jax.model.correlation import METHODS, all_pairs_correlation, local_correlation_lookup, lookup_from_volume
+from ematch_jax.model.warp import bilinear_sample
 
 lookup = jax.jit(local_correlation_lookup, static_argnames=("radius", "method", "unroll"))
 volume_lookup = jax.jit(lambda f0, f1, c, radius: lookup_from_volume(all_pairs_correlation(f0, f1), c, radius),
@@ -32,7 +32,10 @@ def inputs(b=2, h=4, w=5, c=3, seed=0, spread=7.0, special=True):
     return f0, f1, coords
 
 
-@pytest.mark.parametrize("method,unroll", [(m, 1) for m in METHODS if m != "native"] + [("taps", 5)])
+NATIVE_TARGET = "ematch_jax_local_correlation_f32"
+
+
+@pytest.mark.parametrize("method,unroll", [(m, 1) for m in METHODS] + [("taps", 5)])
 def test_lookup_equals_volume_lookup(method, unroll):
     f0, f1, coords = inputs()
     with jax.enable_x64(True):
@@ -103,57 +106,69 @@ def test_lookup_gradients():
 @pytest.mark.parametrize("shape,radius", [((2, 4, 5, 3), 2), ((1, 6, 7, 20), 4), ((1, 5, 9, 128), 4),
                                           ((1, 3, 4, 256), 1)])
 def test_native_lookup_equals_volume_lookup_float32(shape, radius):
-    """The CPU kernel: the float64 volume lookup to float32 rounding, the taps loop's values, the same bits
-    on every call, and what 'auto' picks in float32 (not in float64)."""
-    need_native_kernels()
+    """The CPU kernel (``CpuCorrelation``, what ``cpu_ops().correlation`` is): the float64 volume lookup to
+    float32 rounding, the taps loop's values, the same bits on every call; the kernel runs in float32 (not
+    in float64, nor with ``CpuOptions(native_correlation=False)``, nor past MAX_CHANNELS channels)."""
+    isa = need_native_kernels()
+    corr = CpuCorrelation(CpuOptions(isa=isa))
+    assert cpu_ops(CpuOptions(isa=isa)).correlation == corr
+    native_lookup = jax.jit(corr, static_argnames="radius")
     b, h, w, c = shape
     f0, f1, coords = inputs(b=b, h=h, w=w, c=c, seed=4)
     a0, a1, co = (jnp.asarray(t, jnp.float32) for t in (f0, f1, coords))
-    out = lookup(a0, a1, co, radius=radius, method="native")
+    out = native_lookup(a0, a1, co, radius=radius)
     chex.assert_shape(out, (b, h, w, (2 * radius + 1) ** 2))
     chex.assert_type(out, jnp.float32)
     with jax.enable_x64(True):
         ref = volume_lookup(jnp.asarray(f0), jnp.asarray(f1), jnp.asarray(co, jnp.float64), radius)
     np.testing.assert_allclose(out, ref, atol=2e-6 * np.sqrt(c), rtol=1e-5)
     np.testing.assert_allclose(out, lookup(a0, a1, co, radius=radius, method="taps"), atol=2e-6 * np.sqrt(c), rtol=1e-5)
-    np.testing.assert_array_equal(out, lookup(a0, a1, co, radius=radius, method="native"))
+    np.testing.assert_array_equal(out, native_lookup(a0, a1, co, radius=radius))
     np.testing.assert_array_equal(out[0, 0, 3], 0.0)
-    text = lambda *a: jax.jit(lambda *b: local_correlation_lookup(*b)).lower(*a).as_text()  # noqa: E731 (fresh trace)
-    assert corr_mod.NATIVE_TARGET in text(a0, a1, co)
-    with native.disabled():
-        assert corr_mod.NATIVE_TARGET not in text(a0, a1, co)
+    text = lambda fn, *a: jax.jit(lambda *b: fn(*b, radius=radius)).lower(*a).as_text()  # noqa: E731 (fresh trace)
+    assert native.target(NATIVE_TARGET, isa) in text(corr, a0, a1, co)
+    assert NATIVE_TARGET not in text(CpuCorrelation(CpuOptions(isa=isa, native_correlation=False)), a0, a1, co)
     with jax.enable_x64(True):
-        assert corr_mod.NATIVE_TARGET not in text(jnp.asarray(f0), jnp.asarray(f1), jnp.asarray(coords))
+        assert NATIVE_TARGET not in text(corr, jnp.asarray(f0), jnp.asarray(f1), jnp.asarray(coords))
+    wide = jnp.zeros((1, 2, 3, MAX_CHANNELS + 1), jnp.float32)
+    assert NATIVE_TARGET not in text(corr, wide, wide, jnp.zeros((1, 2, 3, 2), jnp.float32))
 
 
 def test_native_lookup_gradients_equal_taps():
     """The kernel's backward pass (df0 by windows, df1 by scatter into per-part copies) against XLA's
     gradients of the taps loop, for f0, f1 and the coordinates; deterministic."""
-    need_native_kernels()
+    isa = need_native_kernels()
     f0, f1, coords = inputs(b=2, h=5, w=6, c=20, seed=5, spread=2.0)
     args = tuple(jnp.asarray(t, jnp.float32) for t in (f0, f1, coords))
-    grads = lambda m: jax.jit(jax.grad(  # noqa: E731
-        lambda *a: jnp.sum(jnp.cos(local_correlation_lookup(*a, radius=2, method=m))), argnums=(0, 1, 2)))(*args)
-    ours, ref = grads("native"), grads("taps")
+    corr = CpuCorrelation(CpuOptions(isa=isa))
+    grads = lambda fn: jax.jit(jax.grad(  # noqa: E731
+        lambda *a: jnp.sum(jnp.cos(fn(*a, radius=2))), argnums=(0, 1, 2)))(*args)
+    taps = lambda *a, radius: local_correlation_lookup(*a, radius=radius, method="taps")  # noqa: E731
+    ours, ref = grads(corr), grads(taps)
     for g, want in zip(ours, ref):
         chex.assert_type(g, jnp.float32)
         np.testing.assert_allclose(g, want, atol=1e-5, rtol=1e-5)
-    for g, again in zip(ours, grads("native")):
+    for g, again in zip(ours, grads(corr)):
         np.testing.assert_array_equal(g, again)
 
 
 def test_native_kernel_errors():
-    """A window outside the padded map is an error from the kernel (never a read out of bounds);
-    method='native' where it cannot run says why."""
-    need_native_kernels()
+    """A window outside the padded map is an error from the kernel (never a read out of bounds); the former
+    ``method='native'`` is no method of the model's lookup (the kernel plugs in as ``window_dots``), and
+    ``CpuCorrelation`` where the kernel does not apply (float64) is the taps loop."""
+    isa = need_native_kernels()
     q = jnp.ones((3, 8), jnp.float32)
     flat = jnp.ones((40, 8), jnp.float32)
     bad = jnp.asarray([0, 1, 30], jnp.int32)  # 30 + (n - 1) * wp + n - 1 >= 40
     with pytest.raises(Exception, match="outside"):
-        jax.block_until_ready(corr_mod._native_windows(q, flat, bad, 6, 3))
-    ok = corr_mod._native_windows(q, flat, jnp.asarray([0, 1, 2], jnp.int32), 6, 3)
+        jax.block_until_ready(native_window_dots(q, flat, bad, 6, 3, isa))
+    ok = native_window_dots(q, flat, jnp.asarray([0, 1, 2], jnp.int32), 6, 3, isa)
     np.testing.assert_array_equal(ok, 8.0)
+    f = jnp.zeros((1, 2, 3, 4))
+    with pytest.raises(ValueError, match="unknown method 'native'"):
+        local_correlation_lookup(f, f, jnp.zeros((1, 2, 3, 2)), method="native")
+    f0, f1, coords = inputs(b=1, h=3, w=4, c=5, seed=6)
     with jax.enable_x64(True):
-        f = jnp.zeros((1, 2, 3, 4))
-        with pytest.raises(ValueError, match="native"):
-            local_correlation_lookup(f, f, jnp.zeros((1, 2, 3, 2)), method="native")
+        args = tuple(jnp.asarray(t) for t in (f0, f1, coords))
+        np.testing.assert_array_equal(CpuCorrelation(CpuOptions(isa=isa))(*args, radius=2),
+                                      local_correlation_lookup(*args, radius=2, method="taps"))

@@ -8,7 +8,7 @@ import json
 import numpy as np
 import pytest
 
-from ematch_jax.commands import demo
+from ematch_jax.cli import demo
 
 
 @pytest.fixture(scope="module")
@@ -70,7 +70,7 @@ def test_run_passes_the_settings_and_the_held_out_constant(synth_root, tmp_path,
     info = json.loads((synth_root / "synth_info.json").read_text())
     args = argparse.Namespace(out=str(out), steps=7, sequences=len(info["splits"]["train"]), height=info["height"],
                               width=info["width"], duration_s=info["duration_s"], seed=info["seed"],
-                              overrides=["lr=1e-3"], no_progress=True)
+                              overrides=["lr=1e-3"], no_progress=True, ops="xla")
     assert demo.run(args) == 0
 
     assert [c[0] for c in calls] == ["cache-voxels", "train", "eval", "eval", "eval", "eval"]  # synth kept
@@ -78,6 +78,7 @@ def test_run_passes_the_settings_and_the_held_out_constant(synth_root, tmp_path,
     sets = [train[i + 1] for i, a in enumerate(train) if a == "--set"]
     assert sets == ["crop=64x64", "batch_size=2", "lr=8e-4", "lr=1e-3"]  # the user's --set comes last and wins
     assert train[train.index("--steps") + 1] == "7"
+    assert train[train.index("--ops") + 1] == "xla"  # the demo's --ops reaches the trainer
     const_eval = [c for c in calls if "constant-disparity" in c][0]
     assert float(const_eval[const_eval.index("--constant") + 1]) == pytest.approx(
         demo.held_out_median_disparity(synth_root))

@@ -222,7 +222,7 @@ def test_timestamp_files(tmp_path):
 # ----------------------------------------------------------------------------- samples
 def test_flow_samples(tiny):
     from ematch_jax.data.dsec import DSECFlow, read_rectify_map
-    from ematch_jax.voxel import voxel_grid_numpy
+    from ematch_jax.data.voxel import voxel_grid_numpy
 
     root, facts = tiny
     ds = DSECFlow(root, "train")
@@ -254,7 +254,7 @@ def test_flow_samples(tiny):
 
 def test_disparity_and_test_samples(tiny):
     from ematch_jax.data.dsec import DSECDisparity, DSECFlow, read_rectify_map
-    from ematch_jax.voxel import voxel_grid_numpy
+    from ematch_jax.data.voxel import voxel_grid_numpy
 
     root, facts = tiny
     ds = DSECDisparity(root, "train", bins=5)
@@ -329,3 +329,23 @@ def test_dataset_errors(tmp_path):
     ts.write_text("".join(f"{T_OFFSET + 200_000 + i}\n" for i in range(4)))
     with pytest.raises(DataError, match="right/events.h5: file not found"):
         DSECDisparity(root, "train")[0]
+
+
+def test_sequence_without_events_is_named(tmp_path):
+    """Labels (or test timestamps) of a sequence whose events folder is missing: an error naming the sequence,
+    for both tasks and the test split, not a sequence dropped without a word."""
+    import shutil
+
+    from ematch_jax.data.dsec import DSECDisparity, DSECFlow, list_sequences
+
+    root = tmp_path / "d"
+    write_tiny_dsec(root, splits={"flow": {"val": ["seq_b"]}, "disparity": {"val": ["seq_b"]}})
+    shutil.rmtree(root / "train_events" / "seq_b")
+    for task, cls in (("flow", DSECFlow), ("disparity", DSECDisparity)):
+        with pytest.raises(DataError, match=r"train_events: no event folder for 1 sequence\(s\) that have "
+                                            rf"{task} ground truth .*: seq_b"):
+            cls(root, "train")
+    shutil.rmtree(root / "test_events" / "seq_t")
+    with pytest.raises(DataError, match=r"test_events: no event folder .* flow test timestamps .*: seq_t"):
+        list_sequences(root, "flow", "test")
+

@@ -8,14 +8,14 @@ import pytest
 
 from ematch_jax.cli import main
 from ematch_jax.errors import DataError, UserFacingError
-from ematch_jax.evaluation import (
+from ematch_jax.eval.evaluation import (
     best_constant_disparity,
     constant_disparity_predictor,
     evaluate,
     iterate_predictions,
     zero_flow_predictor,
 )
-from ematch_jax.metrics import disparity_metrics, flow_metrics
+from ematch_jax.eval.metrics import disparity_metrics, flow_metrics
 
 
 def _flow_items(n_per_seq=3, seqs=("a", "b"), h=8, w=12, seed=0):
@@ -133,7 +133,7 @@ def synth_root(tmp_path_factory):
 
 def test_eval_cli_checkpoint_end_to_end(synth_root, tiny_model_dir, cached_predictors, tmp_path, capsys):
     from ematch_jax.data.dsec import DSECFlow
-    from ematch_jax.inference import Predictor
+    from ematch_jax.eval.predictor import Predictor
 
     out = tmp_path / "metrics.json"
     pics = tmp_path / "pics"
@@ -154,7 +154,9 @@ def test_eval_cli_checkpoint_end_to_end(synth_root, tiny_model_dir, cached_predi
     for conv in ("pooled", "per_frame"):
         assert all(np.isfinite(rep["overall"][conv][k]) for k in rep["columns"])
     # the numbers are those of the model on the reader's samples
-    pred = Predictor.from_checkpoint(tiny_model_dir)
+    from ematch_jax.kernels import resolve_ops
+
+    pred = Predictor.from_checkpoint(tiny_model_dir, ops=resolve_ops("auto"))  # the command's default --ops
     item = ds[0]
     p0 = pred(item["v0"][None], item["v1"][None], task="flow")["flow"]
     ref = flow_metrics(p0, item["flow"][None], item["valid"][None])

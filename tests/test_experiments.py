@@ -15,7 +15,6 @@ sys.path.insert(0, str(EXP))
 import baselines  # noqa: E402
 
 HAVE_CV2 = importlib.util.find_spec("cv2") is not None
-needs_cv2 = pytest.mark.skipif(not HAVE_CV2, reason="OpenCV baselines need cv2 (pip install -e '.[experiments]')")
 
 
 def _sparse_voxels(rng, h, w, bins=15, density=0.1):
@@ -42,8 +41,10 @@ def test_fill_invalid_rows():
     np.testing.assert_allclose(out, [[5, 5, 5, 7, 7], [5, 5, 5, 5, 5], [1, 1, 1, 1, 1]])
 
 
-@needs_cv2
 def test_opencv_baselines_recover_known_shifts():
+    from conftest import need_cv2
+
+    need_cv2()
     rng = np.random.default_rng(0)
     h, w = 64, 96
     big = _sparse_voxels(rng, h + 20, w + 20)
@@ -114,7 +115,7 @@ def test_generalisation_transforms_and_study(tiny_data, tmp_path):
     from flax import nnx
 
     import generalisation as gen
-    from ematch_jax.checkpoint import save_model
+    from ematch_jax.io.model_dir import save_model
     from ematch_jax.data.dsec import DSECDisparity, DSECFlow
     from ematch_jax.model import EMatch, get_config
 
@@ -160,8 +161,8 @@ def test_ablations_end_to_end(tiny_data, tmp_path, monkeypatch, capsys):
     from flax import nnx
 
     import ablations
-    from ematch_jax import evaluation
-    from ematch_jax.checkpoint import save_model
+    from ematch_jax.eval import evaluation
+    from ematch_jax.io.model_dir import save_model
     from ematch_jax.cli import main as cli_main
     from ematch_jax.model import EMatch, get_config
     from ematch_jax.train.recipes import parse_value
@@ -248,7 +249,7 @@ def test_bench_conv_grad_quick(capsys):
 
 
 def test_bench_winograd_quick(capsys):
-    """The Winograd micro-benchmark times every variant of its smoke shape and says what the layers choose
+    """The Winograd micro-benchmark times every variant of its smoke shape and says what ``cpu_ops()`` chooses
     (or says why it cannot run)."""
     import json
 
@@ -263,7 +264,7 @@ def test_bench_winograd_quick(capsys):
     (row,) = out["shapes"]
     for part in ("forward", "input_grad", "kernel_grad", "layer_vjp"):
         assert row[f"{part}_direct_ms"] > 0 and row[f"{part}_winograd_ms"] > 0 and row[f"{part}_speedup"] > 0
-    assert row["layers_choose"] == {"forward_and_input_grad": "direct", "kernel_grad": "direct"}  # 16x24: too few pixels
+    assert row["cpu_ops_choose"] == {"forward_and_input_grad": "direct", "kernel_grad": "direct"}  # 16x24: too few pixels
 
 
 def test_bench_dense_quick(capsys):
@@ -321,3 +322,34 @@ def test_timed_between_probes_and_adjacent_ratio():
     fake = dict(timed, times_s=[2.0, 2.0, 3.0])
     r = _bench.ratio_to_adjacent_peak(400.0, fake)  # 400 FLOPs: 2 s at 200 FLOP/s is 1x, at 250 1.25x
     assert r["per_run"] == [1.0, 1.25, 1.5] and r["median"] == 1.25
+
+
+@pytest.mark.slow
+def test_benchmarks_quick_writes_the_performance_page(tmp_path):
+    """benchmarks.py --quick (tiny model, 64x96, 2 rounds; three of its five rows, for time) in its own process:
+    one JSON object on stdout with every row timed in both ematch-jax columns (cpu_ops where the kernels run),
+    and the page with the machine, the table and the command that wrote it."""
+    import json
+    import subprocess
+
+    page = tmp_path / "perf.md"
+    proc = subprocess.run([sys.executable, str(EXP / "benchmarks.py"), "--quick", "--out", str(page),
+                           "--rows", "voxels,infer_flow,train_disparity"],
+                          capture_output=True, text=True, timeout=1200, cwd=EXP.parent)
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    doc = json.loads(proc.stdout)
+    assert doc["benchmark"] == "performance" and doc["quick"] and doc["rounds"] == 2
+    columns = ["xla"] + (["cpu_ops"] if doc["machine"]["native_kernels"] else [])
+    assert set(doc["rows"]) == {"voxels", "infer_flow", "train_disparity"}
+    for key, row in doc["rows"].items():
+        for col in columns:
+            assert len(row[col]["times_s"]) == 2, (key, col)
+            assert 0 < row[col]["min_s"] <= row[col]["median_s"] <= row[col]["max_s"], (key, col)
+        assert row["release"] is None  # no --release-src
+    md = page.read_text()
+    assert "python experiments/benchmarks.py --quick --out" in md and doc["machine"]["cpu"] in md
+    for row in doc["rows"].values():
+        assert f"| {row['label']} |" in md
+    for label in ("voxel grid", "inference 64x96, flow", "train step 64x96, disparity", "`cpu_ops()`", "XLA `Ops()`",
+                  "jax / jaxlib"):
+        assert label in md, label

@@ -1,4 +1,4 @@
-"""ematch_jax.host_memory: freed blocks stay in the process (no page faults on reuse), and the opt-out."""
+"""ematch_jax.kernels.host_memory: freed blocks stay in the process (no page faults on reuse), and the opt-out."""
 from __future__ import annotations
 
 import os
@@ -12,7 +12,7 @@ import pytest
 # second round. With glibc's defaults the block is mmap'd anew (65k faults), kept it is reused.
 _PROBE = r"""
 import ctypes, resource
-from ematch_jax.host_memory import keep_freed_memory
+from ematch_jax.kernels.host_memory import keep_freed_memory
 kept = keep_freed_memory()
 assert keep_freed_memory() == kept  # idempotent
 libc = ctypes.CDLL("libc.so.6")

@@ -12,7 +12,7 @@ from tests.test_checkpoint import random_model, random_params
 
 @pytest.fixture(scope="module")
 def tiny_dir(tmp_path_factory):
-    from ematch_jax.checkpoint import save_model
+    from ematch_jax.io.model_dir import save_model
     from ematch_jax.model import get_config
 
     cfg = get_config("tiny")
@@ -25,7 +25,7 @@ def _voxels(shape, seed=0):
 
 
 def test_predictor_pads_crops_and_caches(tiny_dir):
-    from ematch_jax.inference import Predictor
+    from ematch_jax.eval.predictor import Predictor
 
     p = Predictor.from_checkpoint(tiny_dir)
     v0, v1 = _voxels((2, 32, 64, 15))
@@ -58,7 +58,7 @@ def test_predictor_pads_crops_and_caches(tiny_dir):
 def test_predict_voxels_cli_x64(tiny_dir, tmp_path, capsys):
     import jax
 
-    from ematch_jax.inference import Predictor
+    from ematch_jax.eval.predictor import Predictor
     from ematch_jax.model import get_config
 
     v0, v1 = _voxels((1, 40, 50, 15), seed=1)
@@ -113,7 +113,17 @@ def test_predict_mode_and_file_errors(tiny_dir, tmp_path, capsys):
     assert "--voxels, --data" in capsys.readouterr().err
     (tmp_path / "junk.npz").write_bytes(b"not a zip")
     assert main(base + ["--voxels", str(tmp_path / "junk.npz")]) == 1
-    assert "cannot read as .npz" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "junk.npz: not an .npz archive" in err and "pickled" not in err  # (np.load's "pickled data")
+    (tmp_path / "empty.npz").write_bytes(b"")
+    assert main(base + ["--voxels", str(tmp_path / "empty.npz")]) == 1
+    assert "the file is empty" in capsys.readouterr().err
+    (tmp_path / "torn.npz").write_bytes(b"PK\x03\x04 torn")
+    assert main(base + ["--voxels", str(tmp_path / "torn.npz")]) == 1
+    assert "torn.npz: cannot read as .npz" in capsys.readouterr().err
+    (tmp_path / "dir.npz").mkdir()
+    assert main(base + ["--voxels", str(tmp_path / "dir.npz")]) == 1
+    assert "dir.npz: is a folder" in capsys.readouterr().err
     assert main(base + ["--voxels", str(tmp_path / "none.npz")]) == 1
     assert "no such file" in capsys.readouterr().err
     np.savez(tmp_path / "ok.npz", v0=np.zeros((1, 32, 32, 15), np.float32), v1=np.zeros((1, 32, 32, 15), np.float32))
@@ -134,10 +144,13 @@ def test_import_official_errors(tmp_path, capsys):
     assert "--force" in capsys.readouterr().err
     assert main(["import-official", str(weights), str(tmp_path / "o2"), "--tasks", "flow,stereo"]) == 1
     assert "--tasks" in capsys.readouterr().err
+    assert main(["import-official", str(tmp_path / "busy"), str(tmp_path / "o3")]) == 1
+    err = capsys.readouterr().err
+    assert "busy: is a folder, expected a .pth file" in err and "no such file" not in err
 
 
 def test_import_official_flow_only(tmp_path, capsys):
-    from ematch_jax.checkpoint import read_config
+    from ematch_jax.io.model_dir import read_config
 
     out = tmp_path / "flow"
     assert main(["import-official", str(official_fixture("weights.pth")), str(out), "--tasks", "flow"]) == 0
@@ -168,7 +181,7 @@ def test_official_weights_reproduce_release(tmp_path, parity_npz, capsys):
 
 def test_import_official_names_bad_tensors(tmp_path, capsys):
     """A release-format file with a missing, an extra and a mis-shaped tensor: every one is named."""
-    from ematch_jax.torch_pth import load_state_dict
+    from ematch_jax.io.torch_pth import load_state_dict
     from tests.test_torch_pth import T, write_pth
 
     sd = load_state_dict(official_fixture("weights.pth"))
@@ -183,3 +196,38 @@ def test_import_official_names_bad_tensors(tmp_path, capsys):
     for name in ("fpn.smooth2.bias", "backbone.extra.weight", "upsampler.2.bias", str(path)):
         assert name in err, name
     assert not (tmp_path / "out").exists()
+
+
+def _write_release_like(tmp_path, name, sd):
+    from tests.test_torch_pth import T, write_pth
+
+    storages = {str(i): ("HalfStorage", v.reshape(-1)) for i, v in enumerate(sd.values())}
+    records = {k: T(str(i), v.shape) for i, (k, v) in enumerate(sd.items())}
+    return write_pth(tmp_path / name, {"model": records}, storages)
+
+
+def test_import_official_expected_shapes_come_from_the_network(tmp_path, capsys):
+    """One mis-shaped tensor that the configuration is inferred from (``backbone.conv2.weight`` gives the
+    feature width): the error names that tensor with the released network's shape, not the dozens of others
+    that then disagree with a width read from it. A self-consistent file of another size imports, with a note."""
+    from ematch_jax.io.torch_pth import load_state_dict
+
+    sd = {k: v.astype(np.float16) for k, v in load_state_dict(official_fixture("weights.pth")).items()}
+    good = sd["backbone.conv2.weight"].shape
+    bad = dict(sd)
+    bad["backbone.conv2.weight"] = np.zeros((good[0] + 8,) + good[1:], np.float16)
+    path = _write_release_like(tmp_path, "bad.pth", bad)
+    assert main(["import-official", str(path), str(tmp_path / "out")]) == 1
+    err = capsys.readouterr().err
+    assert f"backbone.conv2.weight: expected {tuple(good)}, got {(good[0] + 8,) + tuple(good[1:])}" in err, err
+    assert "mis-shaped 1 tensor(s)" in err and "released network" in err
+    assert not (tmp_path / "out").exists()
+
+    # 4 input channels per group: a consistent 20-bin network, not the release's 15
+    wide = dict(sd)
+    w = sd["backbone.conv1.weight"]
+    wide["backbone.conv1.weight"] = np.concatenate([w, w[:, :1]], axis=1)
+    path = _write_release_like(tmp_path, "wide.pth", wide)
+    assert main(["import-official", str(path), str(tmp_path / "wide")]) == 0
+    err = capsys.readouterr().err
+    assert "not the released network's configuration: bins=20 (release: 15)" in err, err

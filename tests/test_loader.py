@@ -60,8 +60,10 @@ def test_fused_resample_equals_resize_flip_crop(p):
     np.testing.assert_allclose(resample_image(img, p), _reference_transform(img, p), atol=1e-5)
 
 
-def test_resize_matches_opencv_when_available():
-    cv2 = pytest.importorskip("cv2")
+def test_resize_matches_opencv():
+    from conftest import need_cv2
+
+    cv2 = need_cv2()
     img = np.random.default_rng(1).standard_normal((30, 44, 15)).astype(np.float32)
     for sx, sy in ((1.41, 1.12), (0.87, 0.8)):
         p = AugmentParams((30, 44), sx, sy, True)

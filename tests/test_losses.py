@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ematch_jax.losses import LOSSES, get_loss, l1_sequence_loss, l2_sequence_loss, smooth_l1_sequence_loss
+from ematch_jax.train.losses import LOSSES, get_loss, l1_sequence_loss, l2_sequence_loss, smooth_l1_sequence_loss
 
 
 def _nhwc_flow(x):  # (..., 2, H, W) -> (..., H, W, 2)

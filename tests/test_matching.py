@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from jax.test_util import check_grads
 
-import ematch_jax.matching as matching
-from ematch_jax.matching import MATCHERS, get_matcher, global_1d, global_2d, local_1d, local_2d
+import ematch_jax.model.matching as matching
+from ematch_jax.model.matching import MATCHERS, get_matcher, global_1d, global_2d, local_1d, local_2d
 
 
 def softmax(a):
@@ -111,10 +111,9 @@ def test_chunked_equals_unchunked(chunk, monkeypatch):
             full = fn(a0, a1)
             np.testing.assert_allclose(fn(a0, a1, chunk_size=chunk), full, rtol=0, atol=1e-12)
         if chunk == 4:   # the automatic chunking path
-            monkeypatch.setattr(matching, "AUTO_CHUNK_ELEMENTS", 64)
-            for fn in (global_2d, global_1d):
-                np.testing.assert_allclose(fn(a0, a1), fn(a0, a1, chunk_size=10 ** 6), atol=1e-12)
-            assert matching._auto_chunk(20, 20, None) == 1
+            auto = matching._auto_chunk(20, 4, None, max_elements=64)
+            assert auto == 8 and matching._auto_chunk(20, 20, None, max_elements=64) == 1
+            assert matching._auto_chunk(20, 3, None, max_elements=64) is None
 
 
 def test_matcher_gradients():

@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from ematch_jax.metrics import (
+from ematch_jax.eval.metrics import (
     DISPARITY_COLUMNS,
     FLOW_COLUMNS,
     MetricAccumulator,

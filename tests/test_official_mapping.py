@@ -20,7 +20,7 @@ def _tiny_model(**kw):
 
 def test_expected_names_and_shapes_match_the_release():
     from ematch_jax.model import get_config
-    from ematch_jax.model.official import expected_shapes
+    from ematch_jax.io.official import expected_shapes
     from conftest import official_fixture
 
     listed = {}
@@ -36,7 +36,7 @@ def test_expected_names_and_shapes_match_the_release():
 def test_roundtrip_tiny_and_layouts():
     from flax import nnx
 
-    from ematch_jax.model.official import params_to_state_dict, state_dict_to_params
+    from ematch_jax.io.official import params_to_state_dict, state_dict_to_params
 
     cfg, model = _tiny_model()
     params = nnx.state(model, nnx.Param)
@@ -62,7 +62,7 @@ def test_roundtrip_tiny_and_layouts():
 def test_errors_name_missing_extra_and_misshaped():
     from flax import nnx
 
-    from ematch_jax.model.official import params_to_state_dict, state_dict_to_params
+    from ematch_jax.io.official import params_to_state_dict, state_dict_to_params
 
     cfg, model = _tiny_model()
     sd = params_to_state_dict(nnx.state(model, nnx.Param))
@@ -84,7 +84,7 @@ def test_errors_name_missing_extra_and_misshaped():
 def test_infer_config_single_task_and_tiny():
     from flax import nnx
 
-    from ematch_jax.model.official import infer_config, params_to_state_dict
+    from ematch_jax.io.official import infer_config, params_to_state_dict
 
     cfg, model = _tiny_model(tasks=("disparity",))
     sd = params_to_state_dict(nnx.state(model, nnx.Param))
@@ -99,7 +99,7 @@ def test_infer_config_single_task_and_tiny():
 
 
 def test_release_checkpoint_loads(official_weights_path):
-    from ematch_jax.model.official import load_official
+    from ematch_jax.io.official import load_official
 
     model, cfg = load_official(official_weights_path)
     assert cfg.tasks == ("flow", "disparity") and cfg.compat == "official"

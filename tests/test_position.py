@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ematch_jax.position import add_position, sine_position_encoding
+from ematch_jax.model.position import add_position, numpy_sin_cos, sine_position_encoding
 
 
 def encoding_loops(h, w, f, temperature=10000):
@@ -30,7 +30,7 @@ def test_encoding_matches_loops():
         chex.assert_shape(pe, (3, 5, 16))
         chex.assert_type(pe, jnp.float64)
         np.testing.assert_allclose(pe, encoding_loops(3, 5, 8), atol=1e-12)
-    pe32 = jax.jit(lambda: sine_position_encoding(4, 6, trig="numpy"))()
+    pe32 = jax.jit(lambda: sine_position_encoding(4, 6, sin_cos=numpy_sin_cos))()
     chex.assert_shape(pe32, (4, 6, 128))
     chex.assert_type(pe32, jnp.float32)
     np.testing.assert_allclose(pe32, encoding_loops(4, 6, 64), atol=2e-6)
@@ -69,30 +69,49 @@ def test_add_position_windows(splits):
 
 
 def test_trig_modes():
-    """'mkl' (PyTorch's CPU sines) and 'numpy' (correctly rounded) differ by at most one ulp; 'auto'
-    takes MKL where it loads; 'mkl' without MKL is a clear error."""
-    from ematch_jax import _mkl
-    from ematch_jax.position import resolve_trig
+    """MKL's tables (PyTorch's CPU sines, ``kernels.mkl.vml_sin_cos_f32``) and the correctly rounded ones
+    (``numpy_sin_cos``) differ by at most one ulp; ``cpu_ops()`` takes MKL's where it loads, ``Ops()`` the
+    correctly rounded ones; the model's ``position_trig='auto'`` takes its ops' ``sin_cos``, ``'numpy'`` the
+    correctly rounded ones, and ``'mkl'`` without MKL's ``sin_cos`` (or without MKL) is a clear error."""
+    import dataclasses
 
-    ref = np.asarray(sine_position_encoding(48, 64, trig="numpy"))
-    with pytest.raises(ValueError, match="trig must be one of"):
-        sine_position_encoding(4, 4, trig="torch")
+    from flax import nnx
+
+    from ematch_jax.kernels import cpu_ops, cpu_ops_unavailable_reason
+    from ematch_jax.kernels import mkl as _mkl
+    from ematch_jax.model import EMatch, get_config
+    from ematch_jax.model.ops import Ops
+
+    ref = np.asarray(sine_position_encoding(48, 64))
+    np.testing.assert_array_equal(np.asarray(sine_position_encoding(48, 64, sin_cos=numpy_sin_cos)), ref)
+    assert Ops().sin_cos is numpy_sin_cos
+    kernels = cpu_ops_unavailable_reason() is None
+    build = lambda trig, ops: nnx.eval_shape(  # noqa: E731
+        lambda: EMatch(get_config("tiny", position_trig=trig), ops=ops, rngs=nnx.Rngs(0)))
+    mkl_ops = dataclasses.replace(Ops(), sin_cos=_mkl.vml_sin_cos_f32)
     if _mkl.mkl_available():
-        assert resolve_trig("auto") == "mkl"
-        mkl = np.asarray(sine_position_encoding(48, 64, trig="mkl"))
+        if kernels:
+            assert cpu_ops().sin_cos is _mkl.vml_sin_cos_f32
+        mkl = np.asarray(sine_position_encoding(48, 64, sin_cos=_mkl.vml_sin_cos_f32))
         ulps = np.abs(mkl.view(np.int32).astype(np.int64) - ref.view(np.int32).astype(np.int64))
         assert ulps.max() == 1 and 0.005 < (ulps > 0).mean() < 0.2, ((ulps > 0).mean(), ulps.max())
         s, c = _mkl.vml_sin_cos_f32(np.float32([0.0, np.pi / 2, 1e-3]))
         np.testing.assert_allclose(s, np.sin(np.float32([0.0, np.pi / 2, 1e-3])), rtol=1e-7)
         np.testing.assert_allclose(c, np.cos(np.float32([0.0, np.pi / 2, 1e-3])), rtol=1e-7)
+        assert build("mkl", mkl_ops)._sin_cos is _mkl.vml_sin_cos_f32
+        assert build("auto", mkl_ops)._sin_cos is _mkl.vml_sin_cos_f32
+        assert build("numpy", mkl_ops)._sin_cos is numpy_sin_cos
+    assert build("auto", Ops())._sin_cos is numpy_sin_cos
+    with pytest.raises(ValueError, match="position_trig='mkl' needs Ops whose sin_cos is MKL's"):
+        build("mkl", Ops())
     missing = (None, "no libmkl_rt found (pip install mkl, or set EMATCH_MKL_RT)")
     real = _mkl._load
     try:
         _mkl._load = lambda: missing
-        assert resolve_trig("auto") == "numpy"
-        np.testing.assert_array_equal(np.asarray(sine_position_encoding(48, 64, trig="auto")), ref)
+        if kernels:  # the release's tables where MKL loads, else the correctly rounded ones
+            assert cpu_ops().sin_cos is numpy_sin_cos
         with pytest.raises(_mkl.MKLUnavailableError, match="pip install mkl"):
-            sine_position_encoding(4, 4, trig="mkl")
+            sine_position_encoding(4, 4, sin_cos=_mkl.vml_sin_cos_f32)
     finally:
         _mkl._load = real
 

@@ -20,9 +20,10 @@ def synth_root(tmp_path_factory):
 
 @pytest.fixture
 def reuse_predictor(cached_predictors, tiny_model_dir):
-    from ematch_jax.inference import Predictor
+    from ematch_jax.eval.predictor import Predictor
+    from ematch_jax.kernels import resolve_ops
 
-    return Predictor.from_checkpoint(tiny_model_dir)
+    return Predictor.from_checkpoint(tiny_model_dir, ops=resolve_ops("auto"))  # the commands' default --ops
 
 
 def test_predict_dsec_sequence(synth_root, tiny_model_dir, reuse_predictor, tmp_path):
@@ -145,7 +146,7 @@ def test_predict_raw_events_file_errors(synth_root, tiny_model_dir, reuse_predic
 def test_run_dsec_api_limits_and_no_pictures(synth_root, tiny_model_dir, reuse_predictor, tmp_path):
     import argparse
 
-    from ematch_jax import predict_dsec
+    from ematch_jax.cli import predict_dsec
     from ematch_jax.data.dsec import DSECFlow
 
     out = tmp_path / "few"

@@ -34,7 +34,7 @@ def _cmd(data: Path, workdir: Path) -> list[str]:
 
 
 def _params(model_dir: Path) -> dict:
-    from ematch_jax.checkpoint import flatten_params, load_params
+    from ematch_jax.io.model_dir import flatten_params, load_params
 
     return {k: np.asarray(v) for k, v in flatten_params(load_params(model_dir)).items()}
 

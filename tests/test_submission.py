@@ -11,7 +11,7 @@ import pytest
 
 from ematch_jax.data.gt_png import read_disparity_png, read_flow_png, write_disparity_png, write_flow_png
 from ematch_jax.errors import DataError, UserFacingError
-from ematch_jax.submission import (
+from ematch_jax.eval.submission import (
     check_submission, expected_files, expected_size, format_report, png_name, read_file_indices,
     write_submission, zip_submission,
 )
@@ -257,7 +257,7 @@ def test_check_submission_cli(tmp_path, capsys):
 def test_submit_cli_on_synthetic_test_split(tmp_path, monkeypatch, capsys):
     """``submit`` reads the test split, writes a zip the checker accepts, and resumes a folder run.
     The predictor is stubbed (the model itself is tested elsewhere) so this stays fast."""
-    from ematch_jax import inference
+    from ematch_jax.eval import predictor as inference
     from ematch_jax.cli import main
     from ematch_jax.data.synth import write_dataset
 
@@ -274,7 +274,7 @@ def test_submit_cli_on_synthetic_test_split(tmp_path, monkeypatch, capsys):
             return {"flow": np.full((b, h, w, 2), 1.5, np.float32)} if task == "flow" else \
                 {"disparity": np.full((b, h, w), 4.25, np.float32)}
 
-    monkeypatch.setattr(inference.Predictor, "from_checkpoint", classmethod(lambda cls, p, x64=False: FakePredictor()))
+    monkeypatch.setattr(inference.Predictor, "from_checkpoint", classmethod(lambda cls, p, x64=False, ops=None: FakePredictor()))
     z = tmp_path / "out" / "flow.zip"
     assert main(["submit", "--checkpoint", "unused", "--data", str(root), "--task", "flow", "--out", str(z),
                  "--quiet"]) == 0

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from ematch_jax.errors import CheckpointError
-from ematch_jax.torch_pth import load_object, load_state_dict
+from ematch_jax.io.torch_pth import load_object, load_state_dict
 from tests.conftest import official_fixture
 
 # ----------------------------------------------------------------------------------- a tiny writer
@@ -204,6 +204,8 @@ def test_bad_files_raise_checkpoint_error(tmp_path, make, message):
 def test_missing_file(tmp_path):
     with pytest.raises(CheckpointError, match="no such file"):
         load_state_dict(tmp_path / "nope.pth")
+    with pytest.raises(CheckpointError, match="is a folder, expected a .pth file"):
+        load_state_dict(tmp_path)
 
 
 def _raw(path, data):

@@ -63,7 +63,7 @@ def test_changed_settings_refuse_to_resume(tmp_path, capsys):
 def test_cross_task_init_restores_shared_parts(tmp_path):
     from flax import nnx
 
-    from ematch_jax.checkpoint import flatten_params, save_model
+    from ematch_jax.io.model_dir import flatten_params, save_model
     from ematch_jax.errors import CheckpointError
     from ematch_jax.model import get_config
     from ematch_jax.train.trainer import init_model, restore_from_model_dir

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from jax.test_util import check_grads
 
-from ematch_jax.upsample import convex_upsample, resize_bilinear, upsample_displacement
+from ematch_jax.model.upsample import convex_upsample, resize_bilinear, upsample_displacement
 
 
 def interpolate_loops(x, size, align_corners):

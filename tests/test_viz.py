@@ -5,7 +5,7 @@ import numpy as np
 import png
 import pytest
 
-from ematch_jax import viz
+from ematch_jax.eval import viz
 
 
 def _read_png(path):

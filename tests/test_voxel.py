@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from ematch_jax.voxel import (
+from ematch_jax.data.voxel import (
     capacity_bucket,
     pad_events,
     shorten_window,
@@ -69,7 +69,7 @@ def test_matches_numpy_reference(method):
 
 
 def test_padding_shares_one_program_and_jits():
-    from ematch_jax.voxel import _voxel_jit
+    from ematch_jax.data.voxel import _voxel_jit
 
     x, y, t, p = _events(700, seed=2)
     before = None
@@ -77,9 +77,12 @@ def test_padding_shares_one_program_and_jits():
     for n in (300, 500, 700):  # one capacity bucket (1024): one compiled program
         pe = pad_events({"x": x[:n], "y": y[:n], "t": t[:n], "p": p[:n]})
         assert pe["t"].dtype == np.int32 and pe["t"][0] == 0
-        v = np.asarray(voxel_grid(pe["x"], pe["y"], pe["t"], pe["p"], valid=pe["valid"], bins=B, height=H, width=W))
+        v = np.asarray(voxel_grid(pe["x"], pe["y"], pe["t"], pe["p"], valid=pe["valid"], bins=B, height=H, width=W,
+                                  backend="xla"))
         np.testing.assert_allclose(v, voxel_grid_numpy(x[:n], y[:n], t[:n], p[:n], bins=B, height=H, width=W),
                                    atol=2e-5, rtol=0)
+        np.testing.assert_allclose(np.asarray(voxel_grid(pe["x"], pe["y"], pe["t"], pe["p"], valid=pe["valid"],
+                                                         bins=B, height=H, width=W)), v, atol=2e-6, rtol=1e-6)
         size = _voxel_jit.fn._cache_size()
         assert before is None or size == before
         before = size
@@ -126,48 +129,81 @@ BACKENDS = ["xla", "numba"]
 
 
 def _have_numba():
-    from ematch_jax import _voxel_numba
+    from ematch_jax.data import voxel_numba as _voxel_numba
 
     if not _voxel_numba.available():
         pytest.skip("numba is not installed")
 
 
+def _xla(*args, **kw):
+    """The XLA formulation under jit (traced inputs), as a NumPy array."""
+    f = jax.jit(lambda x, y, t, p, m: voxel_grid(x, y, t, p, valid=m, **kw))
+    return np.asarray(f(*(jnp.asarray(a) for a in args)))
+
+
 @pytest.mark.parametrize("standardize", [True, False])
-def test_numba_backend_matches_xla(standardize):
-    """The CPU kernel against the XLA formulation: padded windows with a valid mask, edges, events
-    outside the frame or non-finite, unsorted events, float times under jit, vmap, determinism."""
+def test_numba_matches_xla_and_numpy(standardize):
+    """The host numba function against the XLA formulation and the NumPy reference: padded windows
+    with a valid mask, edges, events outside the frame or non-finite, unsorted events, float times,
+    determinism and independence of the thread split."""
     _have_numba()
+    from ematch_jax.data.voxel_numba import voxel_grid_host
+
     kw = dict(bins=B, height=H, width=W, standardize=standardize)
     x, y, t, p = _events(2500, seed=7)
     x[:8] = [0.0, W - 1e-3, W - 1.0, 3.5, -0.5, W + 1.0, np.nan, np.inf]  # right edge, outside, non-finite
     y[:8] = [0.0, H - 1e-3, H - 1.0, H - 1.0, 2.0, 3.0, 1.0, 1.0]
     pe = pad_events({"x": x, "y": y, "t": t, "p": p}, capacity=4096)
-    f = jax.jit(lambda x, y, t, p, m, backend: voxel_grid(x, y, t, p, valid=m, backend=backend, **kw),
-                static_argnames="backend")
-    args = [jnp.asarray(pe[k]) for k in ("x", "y", "t", "p", "valid")]
-    a, b = (np.asarray(f(*args, backend=be)) for be in BACKENDS)
+    args = [pe[k] for k in ("x", "y", "t", "p", "valid")]
+    b = voxel_grid(*args[:4], valid=args[4], backend="numba", **kw)
+    assert isinstance(b, np.ndarray) and b.shape == (H, W, B) and b.dtype == np.float32
+    a = _xla(*args, **kw)
     np.testing.assert_allclose(b, a, atol=2e-6, rtol=0)
     np.testing.assert_array_equal(b != 0, a != 0)
-    np.testing.assert_array_equal(np.asarray(f(*args, backend="numba")), b)  # deterministic
-    from ematch_jax._voxel_numba import voxel_numpy  # the same stages driven from Python, one thread
-
-    np.testing.assert_array_equal(voxel_numpy(*(pe[k] for k in ("x", "y", "t", "p", "valid")), **kw), b)
     np.testing.assert_allclose(b, voxel_grid_numpy(x, y, t, p, **kw), atol=2e-5, rtol=0)
-    # unsorted events, float32 times (traced), -1/+1 polarity, an all-invalid window
+    # auto on NumPy inputs is the host function; deterministic, whatever the thread split
+    np.testing.assert_array_equal(voxel_grid(*args[:4], valid=args[4], **kw), b)
+    for threads in (1, 3, 7):
+        np.testing.assert_array_equal(voxel_grid_host(*args, threads=threads, **kw), b)
+    # concrete JAX arrays on the CPU are host data too
+    np.testing.assert_array_equal(voxel_grid(*(jnp.asarray(v) for v in args[:4]), valid=jnp.asarray(args[4]),
+                                             backend="numba", **kw), b)
+    # unsorted events, float32 times, -1/+1 polarity, an all-invalid window
     perm = np.random.default_rng(8).permutation(2500)
     tf = ((t - t[0]) / 7.0).astype(np.float32)[perm]
-    g = jax.jit(lambda x, y, t, p, backend: voxel_grid(x, y, t, p, backend=backend, **kw), static_argnames="backend")
-    a, b = (np.asarray(g(x[perm], y[perm], tf, 2.0 * p[perm] - 1, backend=be)) for be in BACKENDS)
-    np.testing.assert_allclose(b, a, atol=2e-6, rtol=0)
-    none = np.asarray(f(*args[:4], jnp.zeros(4096, bool), backend="numba"))
+    ev = (x[perm], y[perm], tf, 2.0 * p[perm] - 1)
+    b = voxel_grid(*ev, backend="numba", **kw)
+    np.testing.assert_allclose(b, _xla(*ev, np.ones(2500, bool), **kw), atol=2e-6, rtol=0)
+    none = voxel_grid(*args[:4], valid=np.zeros(4096, bool), backend="numba", **kw)
     assert none.shape == (H, W, B) and np.all(none == 0)
-    # a batch of windows (vmap), and the auto backend on this CPU is the kernel
-    stack = [jnp.stack([a_, a_]) for a_ in args]
-    vb = np.asarray(jax.jit(jax.vmap(lambda *a_: voxel_grid(*a_[:4], valid=a_[4], backend="numba", **kw)))(*stack))
-    np.testing.assert_array_equal(vb[1], np.asarray(f(*args, backend="numba")))
-    np.testing.assert_array_equal(np.asarray(voxel_grid(*args[:4], valid=args[4], **kw)), vb[0])
     with pytest.raises(ValueError, match="backend"):
         voxel_grid(x, y, t, p, backend="gpu", **kw)
+
+
+def test_numba_float64_and_large_window():
+    """float64 grids (x64 inputs) and a window large enough to split over threads."""
+    _have_numba()
+    from ematch_jax.data.voxel_numba import PARALLEL_MIN, voxel_grid_host
+
+    x, y, t, p = _events(3000, seed=11)
+    kw = dict(bins=B, height=H, width=W)
+    v = voxel_grid_host(x.astype(np.float64), y, t, p, **kw)
+    assert v.dtype == np.float64
+    np.testing.assert_allclose(v, voxel_grid_numpy(x, y, t, p, **kw), atol=2e-6, rtol=0)  # (a float32 grid)
+    with jax.enable_x64(True):
+        a = _xla(x.astype(np.float64), y.astype(np.float64), t, p.astype(np.float64), np.ones(3000, bool), **kw)
+    np.testing.assert_allclose(v, a, atol=1e-9, rtol=0)
+    # an int64 nanosecond clock, beyond the XLA path's int32 arithmetic: exact on the host
+    v = voxel_grid(x, y, (t - t[0]) * 1000 + 1_700_000_000 * 10**9, p, backend="numba", **kw)
+    np.testing.assert_allclose(v, voxel_grid_numpy(x, y, t, p, **kw), atol=2e-5, rtol=0)
+    n = PARALLEL_MIN + 1000
+    rng = np.random.default_rng(12)
+    x, y = rng.uniform(0, 64, n).astype(np.float32), rng.uniform(0, 48, n).astype(np.float32)
+    t, p = np.sort(rng.integers(0, 10**5, n)), rng.integers(0, 2, n)
+    kw = dict(bins=7, height=48, width=64)
+    v = voxel_grid(x, y, t, p, **kw)
+    np.testing.assert_array_equal(voxel_grid_host(x, y, t, p, threads=1, **kw), v)
+    np.testing.assert_allclose(v, voxel_grid_numpy(x, y, t, p, **kw), atol=2e-5, rtol=0)
 
 
 def test_numba_degenerate_windows():
@@ -184,21 +220,96 @@ def test_numba_degenerate_windows():
         np.testing.assert_array_equal(b != 0, a != 0)
 
 
+def test_numba_errors_are_exceptions(monkeypatch):
+    """Bad inputs raise ValueError naming the problem; memory that cannot be had raises MemoryError."""
+    _have_numba()
+    from ematch_jax.data import voxel_numba
+    from ematch_jax.data.voxel_numba import voxel_grid_host
+
+    x, y, t, p = _events(100, seed=13)
+    kw = dict(bins=B, height=H, width=W)
+    with pytest.raises(ValueError, match="y has 99 events"):
+        voxel_grid_host(x, y[:99], t, p, **kw)
+    with pytest.raises(ValueError, match="1-D"):
+        voxel_grid_host(x[None], y, t, p, **kw)
+    with pytest.raises(ValueError, match="p must be a real array"):
+        voxel_grid_host(x, y, t, p.astype(np.complex64), **kw)
+    with pytest.raises(ValueError, match="t must be an integer or float"):
+        voxel_grid_host(x, y, t > 0, p, **kw)
+    with pytest.raises(ValueError, match="valid must be a bool"):
+        voxel_grid_host(x, y, t, p, np.ones(100, np.float32), **kw)
+    with pytest.raises(ValueError, match="too large"):
+        voxel_grid_host(x, y, t, p, bins=B, height=H, width=(1 << 16) + 1)
+    with pytest.raises(ValueError, match="bins"):
+        voxel_grid_host(x, y, t, p, bins=0, height=H, width=W)
+    with pytest.raises(MemoryError):  # an 8 PiB grid: an error, never a grid of NaN
+        voxel_grid(x[:1], y[:1], t[:1], p[:1], bins=1 << 20, height=1 << 15, width=1 << 16, backend="numba")
+
+    def no_memory(nbytes):
+        raise MemoryError(f"cannot allocate {nbytes} bytes")
+
+    monkeypatch.setattr(voxel_numba, "_take", no_memory)
+    with pytest.raises(MemoryError):
+        voxel_grid(x, y, t, p, backend="numba", **kw)
+
+
+def test_backend_selection_under_jit():
+    """Traced inputs: "auto" is the XLA formulation, "numba" a clear error; host inputs: the host function."""
+    _have_numba()
+    x, y, t, p = _events(500, seed=14)
+    kw = dict(bins=B, height=H, width=W)
+    tr = (t - t[0]).astype(np.int32)
+    auto = jax.jit(lambda *a: voxel_grid(*a, **kw))(x, y, tr, p)
+    assert isinstance(auto, jax.Array)
+    host = voxel_grid(x, y, t, p, **kw)
+    assert isinstance(host, np.ndarray)
+    np.testing.assert_allclose(host, np.asarray(auto), atol=2e-6, rtol=0)
+    with pytest.raises(ValueError, match="takes host arrays.*backend='xla'"):
+        jax.jit(lambda *a: voxel_grid(*a, backend="numba", **kw))(x, y, tr, p)
+    with pytest.raises(ValueError, match="takes host arrays"):
+        jax.grad(lambda x: jnp.sum(voxel_grid(x, y, tr, p, backend="numba", **kw)))(jnp.asarray(x))
+    # vmap over a batch of windows: auto traces, so it is the XLA formulation
+    vb = jax.vmap(lambda *a: voxel_grid(*a, **kw))(*(np.stack([a, a]) for a in (x, y, tr, p)))
+    np.testing.assert_allclose(np.asarray(vb[1]), host, atol=2e-6, rtol=0)
+
+
+def test_without_numba(monkeypatch):
+    """Without numba everything works through the XLA formulation; backend="numba" says what is missing."""
+    from ematch_jax.data import voxel_numba
+    from ematch_jax.data.dsec import voxelize_events
+    from ematch_jax.data.voxel import voxel_backend
+
+    monkeypatch.setattr(voxel_numba, "available", lambda: False)
+    assert voxel_backend() == "xla"
+    x, y, t, p = _events(800, seed=15)
+    kw = dict(bins=B, height=H, width=W)
+    v = voxel_grid(x, y, t, p, **kw)
+    assert isinstance(v, jax.Array)
+    np.testing.assert_allclose(np.asarray(v), voxel_grid_numpy(x, y, t, p, **kw), atol=2e-5, rtol=0)
+    vox = voxelize_events({"x": x, "y": y, "t": t, "p": p}, **kw)
+    assert isinstance(vox, np.ndarray) and vox.dtype == np.float32
+    np.testing.assert_allclose(vox, np.asarray(v), atol=2e-6, rtol=0)
+    with pytest.raises(RuntimeError, match="numba is not installed"):
+        voxel_grid(x, y, t, p, backend="numba", **kw)
+
+
 def test_numba_concurrent_calls():
-    """Threads voxelising at once (the loader's workers): more callers than scratch buffers, same grids."""
+    """Threads voxelising at once (the loader's workers), some splitting their window over threads."""
     import threading
 
     _have_numba()
+    from ematch_jax.data.voxel_numba import voxel_grid_host
+
     wins = [pad_events(dict(zip("xytp", _events(400 + 150 * i, seed=20 + i))), capacity=2048) for i in range(8)]
-    one = lambda w: np.asarray(voxel_grid(w["x"], w["y"], w["t"], w["p"], valid=w["valid"], bins=B, height=H,  # noqa: E731
-                                          width=W, backend="numba"))
+    one = lambda w, th=None: voxel_grid_host(w["x"], w["y"], w["t"], w["p"], w["valid"], bins=B, height=H,  # noqa: E731
+                                             width=W, threads=th)
     ref = [one(w) for w in wins]
     bad = []
 
     def work(k):
         for r in range(3):
             i = (k + r) % len(wins)
-            if not np.array_equal(one(wins[i]), ref[i]):
+            if not np.array_equal(one(wins[i], 1 + (k + r) % 3), ref[i]):
                 bad.append(i)
 
     threads = [threading.Thread(target=work, args=(k,)) for k in range(6)]
@@ -209,12 +320,10 @@ def test_numba_concurrent_calls():
     assert not bad
 
 
-@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("backend", ["xla", "auto"])
 def test_gradients(backend):
+    """Derivatives come from the XLA formulation ("auto" traces under grad / jvp)."""
     from jax.test_util import check_grads
-
-    if backend == "numba":
-        _have_numba()
 
     rng = np.random.default_rng(4)
     n = 40

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from jax.test_util import check_grads
 
-from ematch_jax.warp import bilinear_sample, coords_grid, disparity_to_displacement, warp
+from ematch_jax.model.warp import bilinear_sample, coords_grid, disparity_to_displacement, warp
 
 
 def grid_sample_loops(img, coords):

@@ -1,4 +1,4 @@
-"""Winograd F(2x2, 3x3) convolutions (ematch_jax/winograd.py, ematch_jax/native/winograd.cc) against the
+"""Winograd F(2x2, 3x3) convolutions (ematch_jax/kernels/winograd.py, ematch_jax/kernels/native/winograd.cc) against the
 direct convolution and float64."""
 import jax
 import jax.numpy as jnp
@@ -7,13 +7,13 @@ import pytest
 
 from conftest import need_native_kernels
 
-from ematch_jax import winograd
-from ematch_jax.model import layers
+from ematch_jax.kernels import CpuOptions, winograd
+from ematch_jax.kernels.conv import CpuConv
 
 
 @pytest.fixture(autouse=True)
-def _native():
-    need_native_kernels()
+def isa():
+    return need_native_kernels()
 
 
 def _rand(rng, *shape, scale=1.0):
@@ -38,32 +38,33 @@ def _direct(x, w):
 
 
 @pytest.mark.parametrize("shape", [(1, 2, 2, 1), (2, 6, 8, 3), (1, 10, 4, 19), (3, 4, 6, 130), (1, 8, 12, 64)])
-def test_input_transform_is_exact(shape):
+def test_input_transform_is_exact(shape, isa):
     """Adds and subtractions of the same four inputs in the same order: the same bits as XLA's, for channel
     counts with vector tails, one-tile images and several images."""
     x = _rand(np.random.default_rng(1), *shape)
-    np.testing.assert_array_equal(np.asarray(winograd.input_transform(x)), np.asarray(_reference_input_transform(x)))
+    np.testing.assert_array_equal(np.asarray(winograd.input_transform(x, isa=isa)), np.asarray(_reference_input_transform(x)))
 
 
 @pytest.mark.parametrize("shape", [(1, 2, 2, 1), (2, 6, 8, 3), (1, 10, 4, 19), (3, 4, 6, 130)])
-def test_output_transform_transpose_is_exact(shape):
+def test_output_transform_transpose_is_exact(shape, isa):
     """The native transpose of the output transform: the same adds in the same order as its XLA definition,
     the same bits (zeros included: it negates, -0 for 0)."""
     n, h, w, c = shape
     rng = np.random.default_rng(6)
     dy = _rand(rng, n, h, w, c) * jnp.asarray(rng.random((n, h, w, c)) > 0.2, jnp.float32)
-    ours, xla = winograd.output_transform_transpose(dy), winograd.output_transform_transpose_xla(dy)
+    ours, xla = winograd.output_transform_transpose(dy, isa=isa), winograd.output_transform_transpose_xla(dy)
     np.testing.assert_array_equal(np.asarray(ours), np.asarray(xla))
     np.testing.assert_array_equal(np.signbit(ours), np.signbit(xla))
-    assert winograd.OUTPUT_TRANSPOSE_TARGET in str(jax.make_jaxpr(winograd.output_transform_transpose)(dy))
+    assert winograd.OUTPUT_TRANSPOSE_TARGET in str(jax.make_jaxpr(
+        lambda t: winograd.output_transform_transpose(t, isa=isa))(dy))
 
 
-def test_transforms_and_their_transposes():
+def test_transforms_and_their_transposes(isa):
     """output_transform_transpose and kernel_transform_transpose are the transposes: <T a, b> = <a, T^T b>."""
     rng = np.random.default_rng(2)
     m, y = _rand(rng, 16, 2 * 3 * 4, 5), _rand(rng, 2, 6, 8, 5)
     lhs = jnp.vdot(winograd.output_transform(m, (2, 6, 8, 5)), y)
-    np.testing.assert_allclose(lhs, jnp.vdot(m, winograd.output_transform_transpose(y)), rtol=1e-5)
+    np.testing.assert_allclose(lhs, jnp.vdot(m, winograd.output_transform_transpose(y, isa=isa)), rtol=1e-5)
     w, u = _rand(rng, 3, 3, 4, 7), _rand(rng, 16, 4, 7)
     np.testing.assert_allclose(jnp.vdot(winograd.kernel_transform(w), u),
                                jnp.vdot(w, winograd.kernel_transform_transpose(u)), rtol=1e-5)
@@ -71,7 +72,7 @@ def test_transforms_and_their_transposes():
 
 @pytest.mark.parametrize("forward,weight_grad", [(True, True), (True, False), (False, True)])
 @pytest.mark.parametrize("shape", [(2, 8, 6, 5, 7), (1, 12, 16, 40, 24), (1, 2, 4, 3, 130)])
-def test_conv3x3_values_and_gradients_as_accurate_as_direct(shape, forward, weight_grad):
+def test_conv3x3_values_and_gradients_as_accurate_as_direct(shape, forward, weight_grad, isa):
     """Output, input gradient and kernel gradient against float64: within 3x the direct float32 convolution's
     error (plus a floor of 1e-6 of the largest value), with the Winograd or the direct forward and kernel
     gradient."""
@@ -79,7 +80,8 @@ def test_conv3x3_values_and_gradients_as_accurate_as_direct(shape, forward, weig
     rng = np.random.default_rng(3)
     x, w = _rand(rng, n, h, wd, ci), _rand(rng, 3, 3, ci, co, scale=1 / np.sqrt(9 * ci))
     dy = _rand(rng, n, h, wd, co)
-    ours_y, ours_vjp = jax.vjp(lambda a, b: winograd.conv3x3(a, b, None, forward, weight_grad), x, w)
+    options = CpuOptions(isa=isa)
+    ours_y, ours_vjp = jax.vjp(lambda a, b: winograd.conv3x3(a, b, None, forward, weight_grad, options), x, w)
     ours = (ours_y, *ours_vjp(dy))
     direct_y, direct_vjp = jax.vjp(_direct, x, w)
     direct = (direct_y, *direct_vjp(dy))
@@ -95,37 +97,39 @@ def test_conv3x3_values_and_gradients_as_accurate_as_direct(shape, forward, weig
         assert err_ours <= 3 * err_direct + 1e-6, (name, err_ours, err_direct)
 
 
-def test_bad_input_names_the_problem():
+def test_bad_input_names_the_problem(isa):
     with pytest.raises(ValueError, match="winograd.py.*H and W even"):
-        winograd.input_transform(jnp.zeros((1, 5, 4, 3), jnp.float32))
+        winograd.input_transform(jnp.zeros((1, 5, 4, 3), jnp.float32), isa=isa)
     with pytest.raises(ValueError, match="float32"):
-        winograd.input_transform(jnp.zeros((1, 4, 4, 3), jnp.float16))
+        winograd.input_transform(jnp.zeros((1, 4, 4, 3), jnp.float16), isa=isa)
     with pytest.raises(ValueError, match="winograd.py.*H and W even"):
-        winograd.output_transform_transpose(jnp.zeros((1, 4, 5, 3), jnp.float32))
+        winograd.output_transform_transpose(jnp.zeros((1, 4, 5, 3), jnp.float32), isa=isa)
 
 
-def test_layers_choose_winograd_where_it_pays(monkeypatch):
-    """The layers' convolution runs F(2x2, 3x3) for float32 3x3 stride-1 'same' convolutions with enough
-    pixels and channels and even sizes (its forward's values: to rounding of the direct one), and the
-    direct convolution elsewhere."""
+def test_cpu_conv_chooses_winograd_where_it_pays(isa):
+    """``CpuConv`` (``cpu_ops().conv``) runs F(2x2, 3x3) for float32 3x3 stride-1 'same' convolutions with enough
+    pixels and channels (``CpuOptions``' thresholds) and even sizes (its forward's values: to rounding of the
+    direct one), and the direct convolution elsewhere or with ``CpuOptions(winograd=False)``."""
     dn = ("NHWC", "HWIO", "NHWC")
+    options = CpuOptions(isa=isa)
 
-    def conv(x, w, strides=(1, 1), pads=((1, 1), (1, 1))):
-        return layers.conv_general_dilated(x, w, strides, pads,
-                                           dimension_numbers=jax.lax.conv_dimension_numbers(x.shape, w.shape, dn))
+    def conv(x, w, strides=(1, 1), pads=((1, 1), (1, 1)), options=options):
+        return CpuConv(options)(x, w, strides, pads, dimension_numbers=jax.lax.conv_dimension_numbers(x.shape, w.shape, dn))
 
     def uses_winograd(x, w, **kw):
         return winograd.TARGET in str(jax.make_jaxpr(lambda a, b: conv(a, b, **kw))(x, w))
 
     rng = np.random.default_rng(4)
     big, w = _rand(rng, 1, 96, 96, 48), _rand(rng, 3, 3, 48, 48, scale=0.05)
-    assert winograd.pays(big.shape, w.shape) == (True, False)
-    assert winograd.pays((1, 36, 48, 384), (3, 3, 384, 128)) == (False, True)  # the kernel gradient at 1/8
+    assert winograd.pays(big.shape, w.shape, options) == (True, False)
+    assert winograd.pays((1, 36, 48, 384), (3, 3, 384, 128), options) == (False, True)  # the kernel gradient at 1/8
     assert uses_winograd(big, w)
     np.testing.assert_allclose(conv(big, w), _direct(big, w), atol=2e-5)
     assert not uses_winograd(big, w, strides=(2, 2))
     assert not uses_winograd(big[:, :95], w)                        # odd height
     assert not uses_winograd(big[:, :8, :8], w)                     # few pixels
     assert not uses_winograd(big, _rand(rng, 3, 3, 48, 8))          # few channels
-    monkeypatch.setattr(layers, "WINOGRAD", False)
-    assert not uses_winograd(big, w)
+    assert not uses_winograd(big, w, options=CpuOptions(isa=isa, winograd=False))
+    # thresholds 0: every even-sized 3x3 'same' convolution
+    everywhere = CpuOptions(isa=isa, winograd_min_pixels=0, winograd_min_channels=0)
+    assert uses_winograd(big[:, :8, :8], _rand(rng, 3, 3, 48, 8), options=everywhere)

@@ -44,6 +44,7 @@ import numpy as np
 from ematch_jax.data.events_h5 import EventSlicer, read_events, read_rectify_map, rectify_events
 from ematch_jax.data.timestamps import read_disparity_timestamps, read_flow_timestamps, read_test_csv
 from ematch_jax.errors import DataError
+from ematch_jax.tasks import TASKS
 
 __all__ = [
     "DSECFlow", "DSECDisparity", "list_sequences", "val_sequences", "DEFAULT_VAL",
@@ -86,7 +87,6 @@ DEFAULT_VAL = {
 }
 _KNOWN_TRAIN = {"flow": set(FLOW_TRAIN_SEQUENCES), "disparity": set(DISPARITY_TRAIN_SEQUENCES)}
 SPLITS = ("train", "val", "test")
-TASKS = ("flow", "disparity")
 
 
 # ------------------------------------------------------------------------------------- sequences
@@ -114,11 +114,22 @@ def _available(root: Path, task: str, split: str) -> list[str]:
         if not folder.is_dir():
             raise DataError(f"{folder}: folder of the {task} test timestamps not found")
         names = sorted(p.stem for p in folder.glob("*.csv"))
-        return [n for n in names if (root / "test_events" / n).is_dir()]
+        return _with_events(root, "test_events", names, f"{task} test timestamps in {folder}")
     folder = _gt_folder(root, task)
     if not folder.is_dir():
         raise DataError(f"{folder}: folder of the {task} ground truth not found")
-    return sorted(p.name for p in folder.iterdir() if p.is_dir() and (root / "train_events" / p.name).is_dir())
+    names = sorted(p.name for p in folder.iterdir() if p.is_dir())
+    return _with_events(root, "train_events", names, f"{task} ground truth in {folder}")
+
+
+def _with_events(root: Path, events: str, names: list[str], what: str) -> list[str]:
+    """``names``, each of which must have its ``root/<events>/<name>`` folder: a sequence with labels or
+    timestamps but no events is an error naming it (not a sequence dropped without a word)."""
+    missing = [n for n in names if not (root / events / n).is_dir()]
+    if missing:
+        raise DataError(f"{root / events}: no event folder for {len(missing)} sequence(s) that have {what}: "
+                        f"{', '.join(missing)} (download their events, or remove those sequences' labels)")
+    return names
 
 
 def val_sequences(root, task: str, names: list[str] | None = None) -> list[str]:
@@ -156,7 +167,7 @@ def voxelize_events(events: dict, *, bins: int, height: int, width: int) -> np.n
 
     Pads to a power-of-two capacity so that windows share compiled programs.
     """
-    from ematch_jax.voxel import pad_events, voxel_grid
+    from ematch_jax.data.voxel import pad_events, voxel_grid
 
     pe = pad_events(events)
     return np.asarray(voxel_grid(pe["x"], pe["y"], pe["t"], pe["p"], valid=pe["valid"],
@@ -399,3 +410,10 @@ class DSECDisparity(_DSECBase):
         r = self._rows[seq][self._row_of[i]]
         return {"sequence": seq, "index": np.int64(self._row_of[i]), "t_us": np.int64(r[0]),
                 "file_index": np.int64(r[1])}
+
+
+def dataset_class(task: str):
+    """:class:`DSECFlow` for ``'flow'``, :class:`DSECDisparity` for ``'disparity'``."""
+    if task not in TASKS:
+        raise ValueError(f"unknown task {task!r}; expected one of {', '.join(TASKS)}")
+    return DSECFlow if task == "flow" else DSECDisparity

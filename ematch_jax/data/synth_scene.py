@@ -398,7 +398,7 @@ def sample_texture(tex: np.ndarray, tu: np.ndarray, tv: np.ndarray, *, wrap: boo
     h, w = tex.shape[0] - 1, tex.shape[1] - 1
     tu = np.asarray(tu, np.float32)
     tv = np.asarray(tv, np.float32)
-    if wrap:  # (np.mod is ~100x slower than this on float32)
+    if wrap:  # (np.mod is much slower than this on float32)
         tu = tu - np.floor(tu * np.float32(1.0 / w)) * np.float32(w)
         tv = tv - np.floor(tv * np.float32(1.0 / h)) * np.float32(h)
     tu = np.minimum(np.maximum(tu, np.float32(0)), np.float32(w - 1))

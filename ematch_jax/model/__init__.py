@@ -1,6 +1,6 @@
 """The EMatch network in Flax NNX.
 
-``get_config('paper'|'tiny', **overrides)``, ``EMatch(cfg, rngs=nnx.Rngs(0))``,
+``get_config('paper'|'tiny', **overrides)``, ``EMatch(cfg, ops=Ops(), rngs=nnx.Rngs(0))``,
 ``model(v0, v1, task='flow'|'disparity', train=False)``; pure form
 ``graphdef, params = nnx.split(model)`` and ``forward(graphdef, params, v0, v1, task=..., train=...)``.
 """
@@ -8,9 +8,9 @@ from __future__ import annotations
 
 
 def _matcher_registry():
-    """Names of ``ematch_jax.matching.MATCHERS`` (None while that module is unavailable)."""
+    """Names of ``ematch_jax.model.matching.MATCHERS`` (None while that module is unavailable)."""
     try:
-        from ematch_jax.matching import MATCHERS
+        from ematch_jax.model.matching import MATCHERS
     except ImportError:  # pragma: no cover
         return None
     return set(MATCHERS)
@@ -18,5 +18,8 @@ def _matcher_registry():
 
 from ematch_jax.model.config import EMatchConfig, get_config, PRESETS  # noqa: E402
 from ematch_jax.model.ematch import EMatch, count_params, forward  # noqa: E402
+from ematch_jax.model.matching import get_matcher, register_matcher  # noqa: E402
+from ematch_jax.model.ops import Ops  # noqa: E402
 
-__all__ = ["EMatchConfig", "get_config", "PRESETS", "EMatch", "forward", "count_params"]
+__all__ = ["EMatchConfig", "get_config", "PRESETS", "EMatch", "forward", "count_params",
+           "get_matcher", "register_matcher", "Ops"]

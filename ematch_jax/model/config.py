@@ -9,7 +9,8 @@ import dataclasses
 import json
 from typing import Any
 
-TASKS = ("flow", "disparity")
+from ematch_jax.tasks import TASKS
+
 DTYPES = ("float32", "bfloat16", "float16", "float64")
 COMPAT = ("official", "corrected")
 
@@ -23,6 +24,18 @@ def _as_matchers(value) -> tuple:
         (k, tuple(v)) for k, v in items.items() if k not in TASKS)
 
 
+def _record_matcher_modules(matchers: tuple, given: dict) -> tuple:
+    """Sorted ``(name, module)`` pairs of the non-built-in matchers named in ``matchers``: the module
+    from ``given`` (a saved config's record) or else from ``register_matcher``'s record."""
+    try:
+        from ematch_jax.model.matching import BUILTIN_MATCHERS, MATCHER_MODULES
+    except ImportError:  # pragma: no cover
+        return tuple(sorted(given.items()))
+    used = {name for _, names in matchers for name in names} - BUILTIN_MATCHERS
+    modules = {**MATCHER_MODULES, **given}
+    return tuple(sorted((name, modules[name]) for name in used if name in modules))
+
+
 @dataclasses.dataclass(frozen=True)
 class EMatchConfig:
     """Every size and switch of the network. Field groups:
@@ -32,7 +45,10 @@ class EMatchConfig:
       ``feature_channels`` (C, output of the encoder and width of the attention).
     - scales: ``multi_scale`` (1/8 then 1/4; False = 1/8 only, then convex x8 upsampling),
       ``upsample_factor`` (of the finest scale, 4), ``attn_splits`` per scale, ``matchers``
-      per task and scale (names of ``ematch_jax.matching``), ``match_radius`` per scale.
+      per task and scale (names of ``ematch_jax.model.matching``), ``match_radius`` per scale;
+      ``matcher_modules``: ``{name: module}`` of the non-built-in matchers used, filled in from
+      ``register_matcher``'s records, so that a process loading the config can import the module that
+      registers them (omitted from ``to_dict`` when empty).
     - SCA: ``num_blocks`` (self layer + cross-with-FFN layer each), ``num_heads`` (only 1),
       ``ffn_expansion``.
     - refinement: ``num_refine`` iterations per scale, ``corr_radius`` of the 81-channel lookup,
@@ -49,14 +65,14 @@ class EMatchConfig:
     - ``dtype``: compute dtype (params stay float32; ``float64`` needs ``jax.enable_x64``);
       ``remat``: rematerialise the TRN steps and the attention blocks in the backward pass;
       ``scan_unroll``: unroll the TRN's scan over the groups (the same numbers; XLA:CPU compiles
-      convolutions inside a loop body without its fast kernels, 10x slower in training; False keeps
+      convolutions inside a loop body without its fast kernels, far slower in training; False keeps
       one loop body: faster compilation, smaller programs);
       ``precision``: ``None`` (the backend's default, TF32 on recent NVIDIA GPUs) or
       ``'highest'`` / ``'high'`` / ``'default'`` for every conv and matmul of the forward (use
       ``'highest'`` to reproduce the release's float32 numbers on a GPU);
       ``position_trig``: how the float32 sine-position tables are rounded, ``'auto'`` (MKL's vector
       math where it loads, as PyTorch on CPU: bit for bit the release's tables; else correctly
-      rounded), ``'mkl'`` or ``'numpy'`` (``ematch_jax.position``; one ulp apart in ~4% of the entries).
+      rounded), ``'mkl'`` or ``'numpy'`` (``ematch_jax.model.position``; one ulp apart in ~4% of the entries).
     """
 
     bins: int = 15
@@ -68,6 +84,7 @@ class EMatchConfig:
     upsample_factor: int = 4
     attn_splits: tuple = (1, 8)
     matchers: Any = DEFAULT_MATCHERS
+    matcher_modules: Any = ()
     match_radius: tuple = (0, 4)
     num_blocks: int = 6
     num_heads: int = 1
@@ -101,7 +118,11 @@ class EMatchConfig:
                 raise ValueError(f"EMatchConfig.{name} must be a sequence, got {value!r}")
             object.__setattr__(self, name, tuple(value))
         object.__setattr__(self, "matchers", _as_matchers(self.matchers))
+        given = self.matcher_modules
+        given = dict(given.items() if isinstance(given, dict) else (given or ()))
+        object.__setattr__(self, "matcher_modules", tuple(sorted(given.items())))
         self.validate()
+        object.__setattr__(self, "matcher_modules", _record_matcher_modules(self.matchers, given))
 
     # ------------------------------------------------------------------ derived
     @property
@@ -151,7 +172,7 @@ class EMatchConfig:
             bad(f"compat must be one of {COMPAT}, got {self.compat!r}")
         if self.precision not in (None, "default", "high", "highest"):
             bad(f"precision must be None, 'default', 'high' or 'highest', got {self.precision!r}")
-        from ematch_jax.position import TRIG_MODES
+        from ematch_jax.model.position import TRIG_MODES
 
         if self.position_trig not in TRIG_MODES:
             bad(f"position_trig must be one of {TRIG_MODES}, got {self.position_trig!r}")
@@ -170,6 +191,9 @@ class EMatchConfig:
             bad(f"attn_splits must be >= 1, got {self.attn_splits}")
         from ematch_jax.model import _matcher_registry
 
+        recorded = dict(self.matcher_modules)
+        if not all(isinstance(k, str) and isinstance(v, str) and v for k, v in recorded.items()):
+            bad(f"matcher_modules must map matcher names to module names, got {recorded}")
         known = _matcher_registry()
         for task in self.tasks:
             names = dict(self.matchers).get(task)
@@ -177,8 +201,14 @@ class EMatchConfig:
                 bad(f"matchers[{task!r}] needs {n} names, got {names}")
             if known is not None:
                 for name in names[:n]:
+                    if name not in known and name in recorded:
+                        from ematch_jax.model.matching import import_matcher_module
+
+                        import_matcher_module(name, recorded[name])  # MatcherImportError (a ValueError)
+                        known = _matcher_registry()
                     if name not in known:
-                        bad(f"unknown matcher {name!r} for {task} (known: {sorted(known)})")
+                        bad(f"unknown matcher {name!r} for {task} (known: {sorted(known)}; "
+                            "a fork's matcher needs ematch_jax.model.matching.register_matcher)")
         if len(self.motion_channels) != 5:
             bad(f"motion_channels must have 5 entries, got {self.motion_channels}")
         if self.motion_channels[4] <= 2:
@@ -198,6 +228,10 @@ class EMatchConfig:
             v = getattr(self, f.name)
             if f.name == "matchers":
                 v = {k: list(names) for k, names in v}
+            elif f.name == "matcher_modules":
+                if not v:
+                    continue  # configs without fork matchers stay as they were
+                v = dict(v)
             elif isinstance(v, tuple):
                 v = list(v)
             out[f.name] = v

@@ -1,8 +1,9 @@
 """EMatch: TRN features, then per scale (1/8 global, 1/4 local) warp -> position -> SCA ->
 softmax matching -> ConvGRU refinement, with convex upsampling at the end.
 
-``EMatch(cfg, rngs=...)(v0, v1, task=..., train=...)``; inputs ``(B, H, W, bins)`` with ``H, W``
-multiples of ``cfg.stride`` (32). Train mode returns the stacked full-resolution predictions
+``EMatch(cfg, ops=Ops(), rngs=...)(v0, v1, task=..., train=...)``; inputs ``(B, H, W, bins)`` with ``H, W``
+multiples of ``cfg.stride`` (32). Every operation with a faster form elsewhere (convolutions, dense layers,
+attention, the correlation lookup, the position tables) comes from ``ops`` (:mod:`ematch_jax.model.ops`). Train mode returns the stacked full-resolution predictions
 ``(N, B, H, W, 2)`` (flow) / ``(N, B, H, W)`` (disparity), eval mode the last one.
 The pure form is :func:`forward`.
 """
@@ -10,12 +11,18 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import nnx
 
 from ematch_jax.model.attention import FeatureTransformer
 from ematch_jax.model.config import EMatchConfig
+from ematch_jax.model.matching import get_matcher
+from ematch_jax.model.ops import Ops
+from ematch_jax.model.position import add_position, numpy_sin_cos
 from ematch_jax.model.refinement import ContextProjection, UpdateBlock, Upsampler
 from ematch_jax.model.trn import FPN, TRNBackbone, trn_encode
+from ematch_jax.model.upsample import convex_upsample, upsample_displacement
+from ematch_jax.model.warp import coords_grid, warp
 
 #: Stage names of the forward pass: every compiled op carries one in its ``op_name`` (profiles).
 STAGES = ("trn", "warp", "position", "attention", "match", "upsampler_mask", "upsample", "refine_proj",
@@ -27,32 +34,40 @@ _DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16, "float16": jnp.floa
 
 class EMatch(nnx.Module):
     """The EMatch network (parameter names follow the release's modules: ``backbone``, ``fpn``,
-    ``transformer``, ``refine_proj_{task}``, ``refine_{task}``, ``upsampler``)."""
+    ``transformer``, ``refine_proj_{task}``, ``refine_{task}``, ``upsampler``).
 
-    def __init__(self, cfg: EMatchConfig, *, rngs: nnx.Rngs):
+    ``ops``: the operations it runs (:class:`~ematch_jax.model.ops.Ops`; default plain XLA). The same
+    parameters run with any ``ops``; only speed and rounding differ.
+    """
+
+    def __init__(self, cfg: EMatchConfig, *, ops: Ops = Ops(), rngs: nnx.Rngs):
         if not isinstance(cfg, EMatchConfig):
             raise TypeError(f"EMatch needs an EMatchConfig, got {type(cfg).__name__}")
+        if not isinstance(ops, Ops):
+            raise TypeError(f"EMatch needs an Ops value for ops=, got {type(ops).__name__}")
         self.cfg = cfg
+        self.ops = ops
+        self._sin_cos = _position_sin_cos(cfg.position_trig, ops)
         dt = _DTYPES[cfg.dtype]
+        kw = dict(ops=ops, dtype=dt, rngs=rngs)
         c = cfg.feature_channels
         recurrent = cfg.use_trn and cfg.use_convgru
         self.backbone = TRNBackbone(cfg.group_bins, cfg.trn_dims, c, num_scales=cfg.num_scales,
-                                    recurrent=recurrent, dtype=dt, rngs=rngs)
-        self.fpn = FPN(cfg.trn_dims, cfg.fpn_channels, dtype=dt, rngs=rngs) if recurrent else None
+                                    recurrent=recurrent, **kw)
+        self.fpn = FPN(cfg.trn_dims, cfg.fpn_channels, **kw) if recurrent else None
         self.transformer = (FeatureTransformer(c, cfg.num_blocks, ffn_expansion=cfg.ffn_expansion,
                                                use_self=cfg.use_self_attn, use_cross=cfg.use_cross_attn,
-                                               use_ffn=cfg.use_ffn, dtype=dt, rngs=rngs)
+                                               use_ffn=cfg.use_ffn, **kw)
                             if cfg.use_sca else None)
         if cfg.use_refinement:
             corr_ch = (2 * cfg.corr_radius + 1) ** 2
             for task in cfg.tasks:
                 d = 2 if task == "flow" else 1
-                setattr(self, f"refine_proj_{task}",
-                        ContextProjection(c, cfg.hidden_dim, cfg.context_dim, dtype=dt, rngs=rngs))
+                setattr(self, f"refine_proj_{task}", ContextProjection(c, cfg.hidden_dim, cfg.context_dim, **kw))
                 setattr(self, f"refine_{task}",
                         UpdateBlock(corr_ch, d, hidden=cfg.hidden_dim, context=cfg.context_dim,
-                                    motion_channels=cfg.motion_channels, dtype=dt, rngs=rngs))
-        self.upsampler = Upsampler(2 + c, cfg.upsampler_channels, cfg.final_factor, dtype=dt, rngs=rngs)
+                                    motion_channels=cfg.motion_channels, **kw))
+        self.upsampler = Upsampler(2 + c, cfg.upsampler_channels, cfg.final_factor, **kw)
 
     # ------------------------------------------------------------------ checks
     def _check_inputs(self, v0, v1, task):
@@ -69,7 +84,7 @@ class EMatch(nnx.Module):
         s = cfg.stride
         if h % s or w % s:
             raise ValueError(f"EMatch: input height and width must be multiples of {s}, got {h}x{w} "
-                             f"(pad them, e.g. with ematch_jax.inference.Predictor)")
+                             f"(pad them, e.g. with ematch_jax.eval.predictor.Predictor)")
 
     # ---------------------------------------------------------------- forward
     def __call__(self, v0, v1, *, task: str = "flow", train: bool = False):
@@ -83,11 +98,6 @@ class EMatch(nnx.Module):
         cfg = self.cfg
         dt = _DTYPES[cfg.dtype]
         acc = jnp.float64 if dt == jnp.float64 else jnp.float32
-        from ematch_jax.correlation import local_correlation_lookup
-        from ematch_jax.matching import get_matcher
-        from ematch_jax.position import add_position
-        from ematch_jax.upsample import convex_upsample, upsample_displacement
-        from ematch_jax.warp import coords_grid, warp
 
         is_disp = task == "disparity"
         b = v0.shape[0]
@@ -116,8 +126,8 @@ class EMatch(nnx.Module):
             if cfg.use_sca:
                 if cfg.use_position:
                     with _scope("position"):
-                        f0 = add_position(f0, splits, trig=cfg.position_trig)
-                        f1 = add_position(f1, splits, trig=cfg.position_trig)
+                        f0 = add_position(f0, splits, sin_cos=self._sin_cos)
+                        f1 = add_position(f1, splits, sin_cos=self._sin_cos)
                 with _scope("attention"):
                     f0, f1 = self.transformer(f0, f1, splits=splits, remat=cfg.remat)
             f0a, f1a = f0.astype(acc), f1.astype(acc)
@@ -159,7 +169,7 @@ class EMatch(nnx.Module):
                 else:
                     look = as_vector(offset)
                 with _scope("corr_lookup"):
-                    corr = local_correlation_lookup(f0a, f1a, coords0 + look, radius=cfg.corr_radius)
+                    corr = self.ops.correlation(f0a, f1a, coords0 + look, radius=cfg.corr_radius)
                 with _scope("refine_update"):
                     net, delta = block(net, inp, corr.astype(dt), flow.astype(dt))
                 delta = delta.astype(acc)
@@ -180,6 +190,27 @@ class EMatch(nnx.Module):
 
         out = jnp.stack(preds, axis=0) if train else preds[-1]
         return out[..., 0] if is_disp else out
+
+    # ------------------------------------------------------------------ heads
+    def head_modules(self, task: str) -> tuple[str, ...]:
+        """Top-level attribute names used only by ``task``'s head (``refine_proj_<task>``,
+        ``refine_<task>``; empty when the model has no such head). Training freezes the other task's
+        head by these names, and cross-task initialisation lets them start fresh."""
+        if not self.cfg.use_refinement or task not in self.cfg.tasks:
+            return ()
+        return (f"refine_proj_{task}", f"refine_{task}")
+
+
+def _position_sin_cos(trig: str, ops: Ops):
+    """The position tables' rounding: ``cfg.position_trig`` ``'auto'`` takes ``ops.sin_cos``, ``'numpy'``
+    the correctly rounded one, ``'mkl'`` needs ``ops`` whose ``sin_cos`` is MKL's (``kernels.cpu_ops()``)."""
+    if trig == "numpy":
+        return numpy_sin_cos
+    if trig == "mkl" and ops.sin_cos is numpy_sin_cos:
+        raise ValueError("EMatch: position_trig='mkl' needs Ops whose sin_cos is MKL's: build the model with "
+                         "ematch_jax.kernels.cpu_ops() (where MKL loads) or "
+                         "Ops(sin_cos=ematch_jax.kernels.mkl.vml_sin_cos_f32)")
+    return ops.sin_cos
 
 
 def clamp_disparity(d: jax.Array, compat: str = "corrected") -> jax.Array:
@@ -210,5 +241,7 @@ def forward(graphdef, params, v0, v1, *, task: str = "flow", train: bool = False
 
 
 def count_params(params) -> int:
-    """Total number of parameter values in a state / pytree of arrays."""
-    return int(sum(x.size for x in jax.tree.leaves(params)))
+    """Total number of parameter values in a model, a state or a pytree (nested dict) of arrays."""
+    if isinstance(params, nnx.Module):
+        params = nnx.state(params, nnx.Param)
+    return int(sum(int(np.prod(np.shape(x))) for x in jax.tree.leaves(params)))

@@ -16,9 +16,9 @@ class MotionEncoder(nnx.Module):
     ``relu(conv3x3(cat)) -> out - D`` channels, then ``cat[that, flow]``."""
 
     def __init__(self, corr_ch: int, flow_ch: int, channels: tuple = (256, 192, 128, 64, 128), *,
-                 dtype=jnp.float32, rngs: nnx.Rngs):
+                 ops, dtype=jnp.float32, rngs: nnx.Rngs):
         c1, c2, f1, f2, out = channels
-        kw = dict(dtype=dtype, rngs=rngs)
+        kw = dict(ops=ops, dtype=dtype, rngs=rngs)
         self.convc1 = conv(corr_ch, c1, 1, padding=0, **kw)
         self.convc2 = conv(c1, c2, 3, **kw)
         self.convf1 = conv(flow_ch, f1, 7, **kw)
@@ -35,9 +35,9 @@ class MotionEncoder(nnx.Module):
 class FlowHead(nnx.Module):
     """``conv3x3(relu(conv3x3(x, in -> mid)), mid -> D)``: ``(B,H,W,in) -> (B,H,W,D)``."""
 
-    def __init__(self, in_ch: int, mid: int, out_ch: int, *, dtype=jnp.float32, rngs: nnx.Rngs):
-        self.conv1 = conv(in_ch, mid, 3, dtype=dtype, rngs=rngs)
-        self.conv2 = conv(mid, out_ch, 3, dtype=dtype, rngs=rngs)
+    def __init__(self, in_ch: int, mid: int, out_ch: int, *, ops, dtype=jnp.float32, rngs: nnx.Rngs):
+        self.conv1 = conv(in_ch, mid, 3, ops=ops, dtype=dtype, rngs=rngs)
+        self.conv2 = conv(mid, out_ch, 3, ops=ops, dtype=dtype, rngs=rngs)
 
     def __call__(self, x):
         return self.conv2(jax.nn.relu(self.conv1(x)))
@@ -49,10 +49,11 @@ class UpdateBlock(nnx.Module):
     ``(net', delta (B,H,W,D))`` with ``net' = GRU(net, cat[inp, motion(flow, corr)])``."""
 
     def __init__(self, corr_ch: int, flow_ch: int, *, hidden: int = 128, context: int = 128,
-                 motion_channels: tuple = (256, 192, 128, 64, 128), dtype=jnp.float32, rngs: nnx.Rngs):
-        self.encoder = MotionEncoder(corr_ch, flow_ch, motion_channels, dtype=dtype, rngs=rngs)
-        self.gru = ConvGRU(hidden, context + motion_channels[4], dtype=dtype, rngs=rngs)
-        self.flow_head = FlowHead(hidden, 2 * hidden, flow_ch, dtype=dtype, rngs=rngs)
+                 motion_channels: tuple = (256, 192, 128, 64, 128), ops, dtype=jnp.float32, rngs: nnx.Rngs):
+        kw = dict(ops=ops, dtype=dtype, rngs=rngs)
+        self.encoder = MotionEncoder(corr_ch, flow_ch, motion_channels, **kw)
+        self.gru = ConvGRU(hidden, context + motion_channels[4], **kw)
+        self.flow_head = FlowHead(hidden, 2 * hidden, flow_ch, **kw)
 
     def __call__(self, net, inp, corr, flow):
         motion = self.encoder(flow, corr)
@@ -63,9 +64,9 @@ class UpdateBlock(nnx.Module):
 class ContextProjection(nnx.Module):
     """``refine_proj_{task}``: ``feat0 (B,H,W,C) -> (net = tanh, inp = relu)``, split of a 1x1 conv."""
 
-    def __init__(self, in_ch: int, hidden: int, context: int, *, dtype=jnp.float32, rngs: nnx.Rngs):
+    def __init__(self, in_ch: int, hidden: int, context: int, *, ops, dtype=jnp.float32, rngs: nnx.Rngs):
         self.hidden = hidden
-        self.conv = conv(in_ch, hidden + context, 1, padding=0, dtype=dtype, rngs=rngs)
+        self.conv = conv(in_ch, hidden + context, 1, padding=0, ops=ops, dtype=dtype, rngs=rngs)
 
     def __call__(self, feat):
         proj = self.conv(feat)
@@ -76,9 +77,9 @@ class Upsampler(nnx.Module):
     """Convex-upsampling mask (module ``upsampler``):
     ``conv1x1(relu(conv3x3(cat[flow2, feat0], 2+C -> mid)), mid -> 9 f^2)``, ``(B,H,W,2+C) -> (B,H,W,9 f^2)``."""
 
-    def __init__(self, in_ch: int, mid: int, factor: int, *, dtype=jnp.float32, rngs: nnx.Rngs):
-        self.conv1 = conv(in_ch, mid, 3, dtype=dtype, rngs=rngs)
-        self.conv2 = conv(mid, factor * factor * 9, 1, padding=0, dtype=dtype, rngs=rngs)
+    def __init__(self, in_ch: int, mid: int, factor: int, *, ops, dtype=jnp.float32, rngs: nnx.Rngs):
+        self.conv1 = conv(in_ch, mid, 3, ops=ops, dtype=dtype, rngs=rngs)
+        self.conv2 = conv(mid, factor * factor * 9, 1, padding=0, ops=ops, dtype=dtype, rngs=rngs)
 
     def __call__(self, x):
         return self.conv2(jax.nn.relu(self.conv1(x)))

@@ -11,8 +11,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from ematch_jax.model.layers import (ConvGRU, ResidualBlock, call_pure, conv, conv_padded_inputs, instance_norm,
-                                     kaiming_fan_out_init)
+from ematch_jax.model.layers import ConvGRU, ResidualBlock, call_pure, conv, instance_norm, kaiming_fan_out_init
 
 
 def resize_half_pixel_x2(x: jax.Array, size: tuple[int, int]) -> jax.Array:
@@ -20,7 +19,7 @@ def resize_half_pixel_x2(x: jax.Array, size: tuple[int, int]) -> jax.Array:
 
     ``x (B, h, w, C)`` -> ``(B, H, W, C)``; no antialiasing.
     """
-    from ematch_jax.upsample import resize_bilinear
+    from ematch_jax.model.upsample import resize_bilinear
 
     return resize_bilinear(x, size, align_corners=False)
 
@@ -35,10 +34,10 @@ class TRNBackbone(nnx.Module):
     """
 
     def __init__(self, in_ch: int, dims: tuple, out_ch: int, *, num_scales: int = 2,
-                 recurrent: bool = True, dtype=jnp.float32, rngs: nnx.Rngs):
+                 recurrent: bool = True, ops, dtype=jnp.float32, rngs: nnx.Rngs):
         d0, d1, d2, d3 = dims
         ki = kaiming_fan_out_init()
-        kw = dict(dtype=dtype, kernel_init=ki, rngs=rngs)
+        kw = dict(ops=ops, dtype=dtype, kernel_init=ki, rngs=rngs)
         self.recurrent = recurrent
         self.num_scales = num_scales
         self.conv1 = conv(in_ch, d0, 7, stride=2, padding=3, bias=False, **kw)
@@ -61,7 +60,7 @@ class TRNBackbone(nnx.Module):
         return cell(c if h is None else h[i], c)
 
     def step(self, x, hidden=None):
-        c0 = jax.nn.relu(instance_norm(conv_padded_inputs(self.conv1, x)))
+        c0 = jax.nn.relu(instance_norm(self.conv1(x)))
         h0 = self._gru(0, hidden, c0)
         c1 = self.resblock1(jnp.concatenate([c0, h0], axis=-1))
         h1 = self._gru(1, hidden, c1)
@@ -85,8 +84,8 @@ class FPN(nnx.Module):
     ``p_i = up(p_{i+1}) + lat(h_i)`` (half-pixel bilinear), then ``conv3x3(p_i, P -> d_i)``.
     """
 
-    def __init__(self, dims: tuple, channels: int = 64, *, dtype=jnp.float32, rngs: nnx.Rngs):
-        kw = dict(dtype=dtype, rngs=rngs)
+    def __init__(self, dims: tuple, channels: int = 64, *, ops, dtype=jnp.float32, rngs: nnx.Rngs):
+        kw = dict(ops=ops, dtype=dtype, rngs=rngs)
         for i, d in enumerate(dims):
             setattr(self, f"latlayer{i}", conv(d, channels, 1, padding=0, **kw))
             setattr(self, f"smooth{i}", conv(channels, d, 3, **kw))

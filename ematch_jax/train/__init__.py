@@ -1,4 +1,4 @@
-"""Training: losses live in :mod:`ematch_jax.losses`; here the optimiser, state, step, sharding,
+"""Training: losses live in :mod:`ematch_jax.train.losses`; here the optimiser, state, step, sharding,
 checkpoints, recipes, logs and the loop.
 
 ``ematch_jax.train.train(config) -> summary`` trains (or resumes) a run; ``config`` is a
@@ -21,6 +21,8 @@ _LAZY = {
     "make_optimizer": "ematch_jax.train.optim",
     "onecycle_schedule": "ematch_jax.train.optim",
     "make_mesh": "ematch_jax.train.sharding",
+    "register_loss": "ematch_jax.train.losses",
+    "get_loss": "ematch_jax.train.losses",
 }
 
 

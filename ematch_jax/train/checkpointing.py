@@ -6,7 +6,7 @@ Layout of a workdir::
     checkpoints/<step>/    the last ``keep_last`` full training states (params, optimiser state,
                            step, RNG) + a JSON of bookkeeping (best metric so far, ...)
     checkpoints_best/<step>/  the full training state of the best validation so far (one)
-    export/last/, export/best/  model directories (``ematch_jax.checkpoint.save_model``) for
+    export/last/, export/best/  model directories (``ematch_jax.io.model_dir.save_model``) for
                            ``eval``/``predict``/``--init-from``
     metrics.jsonl, events.out.tfevents.*   logs
 
@@ -105,6 +105,6 @@ class TrainCheckpoints:
 
 def export_model(workdir, name: str, model_cfg, params, metadata: dict) -> Path:
     """``workdir/export/<name>`` as a model directory (atomic replace); returns its path."""
-    from ematch_jax.checkpoint import save_model
+    from ematch_jax.io.model_dir import save_model
 
     return save_model(Path(workdir) / EXPORT_DIR / name, model_cfg, params, metadata=metadata)

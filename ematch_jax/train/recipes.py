@@ -26,7 +26,7 @@ MODES = ("flow", "disparity", "unified")
 RESUME_SAFE_FIELDS = frozenset(
     {"workdir", "data", "cache_dir", "log_every", "val_every", "val_max_samples", "keep_last", "ckpt_every",
      "prefetch", "progress", "multihost", "num_devices", "export", "tensorboard", "compile_cache",
-     "ckpt_async"}
+     "ckpt_async", "ops"}
 )
 
 
@@ -44,7 +44,9 @@ class TrainConfig:
     - optimisation: ``steps``, ``lr`` (peak), ``pct_start``, ``div_factor``, ``final_div_factor``,
       ``schedule_extra`` (OneCycle length = ``steps + schedule_extra``; ``None`` = the release's
       10000 single-task / 20000 unified), ``weight_decay``, ``grad_clip``.
-    - loss: ``gamma``, ``max_value``, ``loss_flow`` / ``loss_disparity`` (names of ``ematch_jax.losses.LOSSES``).
+    - loss: ``gamma``, ``max_value``, ``loss_flow`` / ``loss_disparity`` (names of ``ematch_jax.train.losses.LOSSES``,
+      ``register_loss`` adds some; a function passed as ``train(..., losses={task: fn})`` is recorded as
+      ``'module:qualname'``).
     - bookkeeping: ``log_every``, ``ckpt_every``, ``keep_last``, ``ckpt_async`` (Orbax writes in the
       background while training goes on; False: every save completes before the next step, for
       runs that get paused, e.g. SIGSTOPped, longer than Orbax's 300 s wait), ``val_every``
@@ -91,6 +93,7 @@ class TrainConfig:
     sharding: str = "replicated"
     multihost: bool = False
     compile_cache: str | None = None
+    ops: str = "auto"
 
     def __post_init__(self):
         object.__setattr__(self, "crop", tuple(int(c) for c in self.crop) if self.crop else None)
@@ -137,7 +140,7 @@ class TrainConfig:
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
         d["crop"] = list(self.crop) if self.crop else None
-        d["model"] = {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.model.items()}
+        d["model"] = json.loads(json.dumps(self.model))  # nested tuples (e.g. matchers) as lists, as saved
         return d
 
     @classmethod

@@ -8,26 +8,27 @@ or ``disparity (B, H, W)``); for several it is ``{task: batch}``.
 
 Per update: forward in train mode (``(N, B, H, W, 2)`` / ``(N, B, H, W)`` predictions), the task's loss
 in float32 (whatever the model's compute dtype), gradients, global-norm clipping, AdamW. Parameters
-that only the *other* task uses (its refinement head: ``refine_proj_<task>``, ``refine_<task>``) are
-frozen during an update, moments and weight decay included, as PyTorch does for parameters whose
-gradient is ``None``. An update whose loss or gradient is not finite is skipped (state unchanged,
-``<task>/skipped`` = 1 in the metrics), as the release skips NaN losses; never a silent NaN.
+that only the *other* task uses (its head: the model's ``head_modules(task)``, for EMatch
+``refine_proj_<task>`` and ``refine_<task>``) are frozen during an update, moments and weight decay
+included, as PyTorch does for parameters whose gradient is ``None``. An update whose loss or gradient
+is not finite is skipped (state unchanged, ``<task>/skipped`` = 1 in the metrics), as the release skips
+NaN losses; never a silent NaN.
 
 :func:`jit_train_step` places it on a mesh (see :mod:`ematch_jax.train.sharding`).
 """
 from __future__ import annotations
 
-import re
-from typing import Any, Callable, Sequence
+import functools
+from typing import Any, Callable, Mapping, Sequence
 
 import jax
 import jax.numpy as jnp
 import optax
 
-from ematch_jax.losses import get_loss
+from ematch_jax.tasks import TASKS
+from ematch_jax.train.losses import get_loss, split_loss_output
 from ematch_jax.train.state import TrainState
 
-TASKS = ("flow", "disparity")
 
 
 def _path_str(path) -> str:
@@ -40,15 +41,33 @@ def _path_str(path) -> str:
     return "/".join(parts)
 
 
-def task_head_pattern(task: str) -> re.Pattern:
-    """Parameter paths that belong to ``task``'s own head (``refine_proj_<task>``, ``refine_<task>``)."""
-    return re.compile(rf"(^|/)refine(_proj)?_{task}(/|$)")
+def default_head_modules(task: str) -> tuple[str, ...]:
+    """EMatch's naming of ``task``'s head (``refine_proj_<task>``, ``refine_<task>``), for models
+    without a ``head_modules`` method."""
+    return (f"refine_proj_{task}", f"refine_{task}")
 
 
-def frozen_mask(params, task: str):
-    """Tree of Python bools like ``params``: True where a parameter belongs to another task's head."""
-    pats = [task_head_pattern(t) for t in TASKS if t != task]
-    return jax.tree_util.tree_map_with_path(lambda p, _: any(r.search(_path_str(p)) for r in pats), params)
+def task_heads(graphdef, params=None) -> dict[str, tuple[str, ...]]:
+    """``{task: top-level attribute names of task's own head}`` for every task of ``TASKS``, from the
+    model's ``head_modules(task)`` (``graphdef`` may be the module itself; otherwise it is merged with
+    ``params``, which may be tracers). Models without the method: :func:`default_head_modules`."""
+    from flax import nnx
+
+    model = graphdef
+    if isinstance(graphdef, nnx.GraphDef):
+        model = nnx.merge(graphdef, params) if params is not None else None
+    fn = getattr(model, "head_modules", None)
+    return {t: tuple(fn(t)) if fn is not None else default_head_modules(t) for t in TASKS}
+
+
+def frozen_mask(params, task: str, heads: Mapping[str, Sequence[str]] | None = None):
+    """Tree of Python bools like ``params``: True where a parameter belongs to another task's head.
+
+    ``heads``: ``{task: top-level names}`` (:func:`task_heads`; default :func:`default_head_modules`).
+    """
+    heads = heads if heads is not None else {t: default_head_modules(t) for t in TASKS}
+    frozen = {name for t, names in heads.items() if t != task for name in names}
+    return jax.tree_util.tree_map_with_path(lambda p, _: _path_str(p).split("/")[0] in frozen, params)
 
 
 def _keep_frozen(new, old, mask, params_def):
@@ -75,13 +94,18 @@ def make_train_step(
     max_value: float = 400.0,
     apply_fn: Callable | None = None,
     schedule: Callable | None = None,
+    heads: Mapping[str, Sequence[str]] | None = None,
 ) -> Callable[[TrainState, dict, jax.Array], tuple[TrainState, dict]]:
-    """The pure step. ``losses``: ``{task: name or fn}`` (default: the release's loss per task).
+    """The pure step. ``losses``: ``{task: name or fn}`` (default: the release's loss per task); a
+    loss is ``fn(preds, target, valid, *, gamma, max_value) -> loss`` or ``-> (loss, aux)``.
 
     ``apply_fn(graphdef, params, v0, v1, *, task, train)`` defaults to ``ematch_jax.model.forward``.
     ``schedule``: the optimiser's learning-rate schedule, only to report ``lr``.
-    Metrics: ``<task>/loss``, ``<task>/epe``, ``<task>/1px|3px|5px``, ``<task>/grad_norm``,
-    ``<task>/skipped``, ``<task>/valid_fraction`` and ``lr`` (the learning rate of the step).
+    ``heads``: ``{task: top-level parameter names of its head}`` frozen in the other task's updates
+    (default :func:`task_heads` of ``graphdef``: the model's ``head_modules``).
+    Metrics: ``<task>/loss``, ``<task>/grad_norm``, ``<task>/skipped``, ``lr`` (the learning rate of
+    the step) and ``<task>/<key>`` for each entry of the loss's ``aux`` (the built-in losses: ``epe``,
+    ``1px|3px|5px``, ``valid_fraction``).
     """
     updates = tuple(updates)
     if not updates or any(t not in TASKS for t in updates):
@@ -95,14 +119,14 @@ def make_train_step(
         def objective(p):
             preds = apply_fn(graphdef, p, batch["v0"], batch["v1"], task=task, train=True)
             preds = preds.astype(jnp.promote_types(preds.dtype, jnp.float32))  # bf16 -> f32; f64 stays
-            loss, aux = loss_fns[task](preds, batch[task], batch["valid"], gamma=gamma, max_value=max_value)
-            return loss, aux
+            out = loss_fns[task](preds, batch[task], batch["valid"], gamma=gamma, max_value=max_value)
+            return split_loss_output(out)
 
         (loss, aux), grads = jax.value_and_grad(objective, has_aux=True)(params)
         gnorm = optax.tree.norm(grads)
         new_updates, new_opt = tx.update(grads, opt_state, params)
         new_params = optax.apply_updates(params, new_updates)
-        mask = frozen_mask(params, task)
+        mask = frozen_mask(params, task, heads if heads is not None else task_heads(graphdef, params))
         if any(jax.tree.leaves(mask)):
             pdef = jax.tree.structure(params)
             new_params = jax.tree.map(lambda n, o, m: o if m else n, new_params, params, mask)
@@ -163,8 +187,15 @@ def jit_train_step(step: Callable, mesh, state: TrainState, *, rule: str = "repl
     from ematch_jax.train.sharding import batch_sharding, replicated, tree_shardings
 
     state_sh = tree_shardings(mesh, state, rule)
+
+    @functools.wraps(step)
+    def on_mesh(*args):
+        # the mesh is visible while tracing: batch-local kernels (``cpu_ops``) then run per device shard
+        with jax.sharding.use_abstract_mesh(mesh.abstract_mesh):
+            return step(*args)
+
     jitted = jax.jit(
-        step,
+        on_mesh,
         in_shardings=(state_sh, batch_sharding(mesh), replicated(mesh)),
         out_shardings=(state_sh, replicated(mesh)),
         donate_argnums=(0,),

@@ -26,9 +26,11 @@ from typing import Any, Callable
 import numpy as np
 
 from ematch_jax.errors import CheckpointError, DataError, UserFacingError
+from ematch_jax.io.files import write_json_atomic
 from ematch_jax.train.recipes import TrainConfig, incompatible_changes
 
 CONFIG_FILE = "config.json"
+OPS_FILE = "ops.json"  # the Ops the run's last start resolved cfg.ops to (Ops.describe)
 GT_KEY = {"flow": "flow", "disparity": "disparity"}
 SCORE_NAME = {"flow": "EPE", "disparity": "MAE"}
 
@@ -53,9 +55,7 @@ def setup_compile_cache(path: str | None) -> str | None:
 
 
 def _write_json_atomic(path: Path, doc: dict) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(json.dumps(doc, indent=2, sort_keys=True) + "\n")
-    os.replace(tmp, path)
+    write_json_atomic(path, doc, sort_keys=True)
 
 
 def check_or_write_config(workdir: Path, cfg: TrainConfig, model_cfg) -> bool:
@@ -73,9 +73,13 @@ def check_or_write_config(workdir: Path, cfg: TrainConfig, model_cfg) -> bool:
                 f"{k}: {saved.get('model', {}).get(k)!r} -> {v!r}" for k, v in doc["model"].items()
                 if saved.get("model", {}).get(k) != v))
         if diffs:
+            custom = [f"{k}={saved['train'][k]!r}" for k in ("loss_flow", "loss_disparity")
+                      if ":" in str(saved.get("train", {}).get(k, "")) and saved["train"][k] != doc["train"].get(k)]
+            hint = (f" The run was trained with custom loss functions ({', '.join(custom)}): pass the same "
+                    "ones again, train(..., losses={task: fn})." if custom else "")
             raise CheckpointError(
                 f"{path}: this workdir holds a run with different settings; resuming would not continue it. "
-                "Changed: " + "; ".join(diffs) + ". Use a new --workdir, or rerun with the original settings."
+                "Changed: " + "; ".join(diffs) + ". Use a new --workdir, or rerun with the original settings." + hint
             )
         merged = {**saved, "train": doc["train"]}  # safe fields (intervals, paths) take their new values
         _write_json_atomic(path, merged)
@@ -84,29 +88,33 @@ def check_or_write_config(workdir: Path, cfg: TrainConfig, model_cfg) -> bool:
     return False
 
 
-def init_model(model_cfg, seed: int):
-    """``(graphdef, params)`` of a fresh ``EMatch(model_cfg)`` (the model's own, host-side initialisers)."""
+def init_model(model_cfg, seed: int, ops=None):
+    """``(graphdef, params)`` of a fresh ``EMatch(model_cfg, ops=ops)`` (default ``Ops()``; the model's own,
+    host-side initialisers: the same parameters whatever ``ops``)."""
     from flax import nnx
 
-    from ematch_jax.model import EMatch
+    from ematch_jax.model import EMatch, Ops
 
-    return nnx.split(EMatch(model_cfg, rngs=nnx.Rngs(seed)))
+    return nnx.split(EMatch(model_cfg, ops=Ops() if ops is None else ops, rngs=nnx.Rngs(seed)))
 
 
-def restore_from_model_dir(params, source_dir, tasks) -> tuple[Any, dict]:
+def restore_from_model_dir(params, source_dir, tasks, heads=None) -> tuple[Any, dict]:
     """Copy every parameter of the model directory ``source_dir`` whose path and shape match into
     ``params`` (an ``nnx.State``). Shared (non-head) parameters must all match; heads of ``tasks``
-    absent in the source stay fresh. Returns ``(params, report)``."""
+    absent in the source stay fresh. ``heads``: ``{task: top-level names of its head}``
+    (``ematch_jax.train.step.task_heads``, the model's ``head_modules``; default EMatch's naming).
+    Returns ``(params, report)``."""
     import jax.numpy as jnp
     from flax import nnx
 
-    from ematch_jax.checkpoint import flatten_params, load_params, read_config
-    from ematch_jax.train.step import TASKS, task_head_pattern
+    from ematch_jax.io.model_dir import flatten_params, load_params, read_config
+    from ematch_jax.train.step import TASKS, default_head_modules
 
     src_cfg, _ = read_config(source_dir)
     source = flatten_params(load_params(source_dir))
     pure = nnx.to_pure_dict(params)
-    heads = [task_head_pattern(t) for t in TASKS]
+    heads = heads if heads is not None else {t: default_head_modules(t) for t in TASKS}
+    head_names = {name for names in heads.values() for name in names}
     restored, fresh, bad_shared = [], [], []
 
     def walk(tree, prefix):
@@ -123,7 +131,7 @@ def restore_from_model_dir(params, source_dir, tasks) -> tuple[Any, dict]:
             else:
                 out[k] = v
                 fresh.append(path)
-                if not any(h.search(path) for h in heads):
+                if path.split("/")[0] not in head_names:
                     bad_shared.append(f"{path} {'missing' if src is None else f'shape {tuple(np.shape(src))} vs {tuple(v.shape)}'}")
         return out
 
@@ -169,13 +177,13 @@ def _host(tree):
 # ------------------------------------------------------------------------------------------ data
 def default_data(cfg: TrainConfig, task: str, split: str):
     """The DSEC-format dataset of ``task`` and ``split`` under ``cfg.data``."""
-    from ematch_jax.data.dsec import DSECDisparity, DSECFlow
+    from ematch_jax.data.dsec import dataset_class
 
     if not cfg.data:
         raise DataError("no training data given (--data DIR, a DSEC-format folder; `ematch-jax synth` writes one)")
     if not Path(cfg.data).is_dir():
         raise DataError(f"{cfg.data}: no such data folder")
-    cls = DSECFlow if task == "flow" else DSECDisparity
+    cls = dataset_class(task)
     return cls(cfg.data, split, bins=cfg.bins, cache_dir=cfg.cache_dir)
 
 
@@ -187,6 +195,34 @@ def make_loader(dataset, cfg: TrainConfig, task: str, batch_size: int, seed: int
 
     return Loader(dataset, batch_size=batch_size, task=task, crop_size=cfg.crop, augment=cfg.augment, seed=seed,
                   shuffle=True, prefetch=cfg.prefetch)
+
+
+def resolve_losses(cfg: TrainConfig, losses=None) -> tuple[TrainConfig, dict]:
+    """``(cfg, {task: loss name or function})`` of the trained tasks: ``losses`` (``{task: fn or
+    name}``) wins over ``cfg.loss_<task>``, and the returned ``cfg`` records a function as its
+    ``'module:qualname'``. A config naming such a function (a resumed run) needs it passed again."""
+    from ematch_jax.train.losses import loss_name
+
+    losses = dict(losses or {})
+    unknown = sorted(set(losses) - set(GT_KEY))
+    if unknown:
+        raise UserFacingError(f"losses: unknown task(s) {unknown} (tasks: {', '.join(GT_KEY)})")
+    chosen, record = {}, {}
+    for task in cfg.tasks:
+        field = f"loss_{task}"
+        given = losses.get(task)
+        if given is None:
+            name = getattr(cfg, field)
+            if isinstance(name, str) and ":" in name:
+                raise UserFacingError(f"{field}={name!r} names a custom loss function: pass the same function "
+                                      f"again, e.g. train(..., losses={{{task!r}: {name.rsplit(':', 1)[-1]}}})")
+            chosen[task] = name
+        elif isinstance(given, str) or callable(given):
+            chosen[task] = given
+            record[field] = given if isinstance(given, str) else loss_name(given)
+        else:
+            raise UserFacingError(f"losses[{task!r}]: expected a loss function or name, got {type(given).__name__}")
+    return (cfg.replace(**record) if record else cfg), chosen
 
 
 def _batch_arrays(batch: dict, task: str) -> dict:
@@ -208,13 +244,13 @@ def make_validator(graphdef, model_cfg, apply_fn=None):
 
     if apply_fn is None:
         from ematch_jax.model import forward as apply_fn  # noqa: N813
-    from ematch_jax.inference import pad_to_multiple
+    from ematch_jax.eval.predictor import pad_to_multiple
 
     fns = {t: jax.jit(lambda p, a, b, t=t: apply_fn(graphdef, p, a, b, task=t, train=False)) for t in ("flow", "disparity")}
     stride = getattr(model_cfg, "stride", 32)
 
     def validate(params, dataset, task, max_samples):
-        from ematch_jax.evaluation import evaluate
+        from ematch_jax.eval.evaluation import evaluate
 
         def predict(v0, v1):
             a, (h, w) = pad_to_multiple(np.asarray(v0, np.float32), stride)
@@ -234,6 +270,8 @@ def train(
     apply_fn: Callable | None = None,
     init_fn: Callable | None = None,
     stop_after: int | None = None,
+    losses: dict[str, Callable | str] | None = None,
+    ops=None,
 ) -> dict:
     """Train (or resume) the run described by ``config``; returns a summary dict.
 
@@ -241,12 +279,18 @@ def train(
     ``cfg.data``); ``apply_fn`` replaces ``ematch_jax.model.forward`` and ``init_fn(model_cfg, seed) ->
     (graphdef, params)`` replaces :func:`init_model` (tests, other networks); ``stop_after`` ends the
     process's work after that many steps of this call without it counting as the end of training (tests).
+    ``losses``: ``{task: fn}`` in place of ``cfg.loss_<task>``, ``fn(preds, target, valid, *, gamma,
+    max_value) -> loss`` or ``-> (loss, aux)`` (:mod:`ematch_jax.train.losses`); the run's config
+    records it as ``'module:qualname'``, and resuming such a run needs the same function again.
+    ``ops``: the model's :class:`~ematch_jax.model.Ops` (a fork's), in place of ``cfg.ops``
+    (``'auto'|'cpu'|'xla'``); the workdir's ``ops.json`` records what the model was built with.
 
     Summary: ``workdir``, ``mode``, ``steps``, ``start_step``, ``final`` (last logged train metrics),
     ``val`` (last validation), ``best`` (score, step), ``exports`` (paths), ``seconds``,
     ``samples_per_second``, ``init_from`` (report) and ``resumed``.
     """
     cfg = config if isinstance(config, TrainConfig) else TrainConfig.from_dict(config)
+    cfg, loss_choice = resolve_losses(cfg, losses)
     if not cfg.workdir:
         raise UserFacingError("no --workdir given")
     from ematch_jax.train.sharding import maybe_initialize_distributed
@@ -256,12 +300,13 @@ def train(
 
     import jax
 
+    from ematch_jax.kernels import resolve_ops
     from ematch_jax.train import sharding as sh
     from ematch_jax.train.checkpointing import TrainCheckpoints, export_model
     from ematch_jax.train.logging import MetricsLog
     from ematch_jax.train.optim import make_optimizer, onecycle_schedule
     from ematch_jax.train.state import TrainState
-    from ematch_jax.train.step import jit_train_step, make_train_step
+    from ematch_jax.train.step import jit_train_step, make_train_step, task_heads
 
     main = sh.is_main_process()
     workdir = Path(cfg.workdir).absolute()
@@ -278,7 +323,21 @@ def train(
 
     # ---- model, optimiser, state
     t_setup = time.perf_counter()
-    graphdef, params = (init_fn or init_model)(model_cfg, cfg.seed)
+    if ops is None:
+        try:
+            ops = resolve_ops(cfg.ops)
+        except (RuntimeError, ValueError) as e:
+            raise UserFacingError(f"ops={cfg.ops!r}: {e}") from None
+    graphdef, params = init_fn(model_cfg, cfg.seed) if init_fn else init_model(model_cfg, cfg.seed, ops)
+    if init_fn:
+        from flax import nnx
+
+        built_ops = getattr(nnx.merge(graphdef, params), "ops", None)
+    else:
+        built_ops = ops
+    if main:
+        _write_json_atomic(workdir / OPS_FILE, built_ops.describe() if built_ops is not None else {"name": "unknown"})
+    heads = task_heads(graphdef, params)
     schedule = onecycle_schedule(
         cfg.schedule_total, cfg.lr, pct_start=cfg.pct_start, div_factor=cfg.div_factor,
         final_div_factor=cfg.final_div_factor, updates_per_step=len(cfg.tasks),
@@ -290,8 +349,8 @@ def train(
     log = MetricsLog(workdir, tensorboard=cfg.tensorboard, enabled=main)
 
     state = TrainState.create(params, tx, cfg.seed)
-    step_fn = make_train_step(graphdef, tx, updates=cfg.tasks, losses={"flow": cfg.loss_flow, "disparity": cfg.loss_disparity},
-                              gamma=cfg.gamma, max_value=cfg.max_value, apply_fn=apply_fn, schedule=schedule)
+    step_fn = make_train_step(graphdef, tx, updates=cfg.tasks, losses=loss_choice, gamma=cfg.gamma,
+                              max_value=cfg.max_value, apply_fn=apply_fn, schedule=schedule, heads=heads)
     jitted, state_sh = jit_train_step(step_fn, mesh, state, rule=cfg.sharding)
     state = jax.device_put(state, state_sh)
 
@@ -307,7 +366,7 @@ def train(
     else:
         start = 0
         if cfg.init_from:
-            p, init_report = restore_from_model_dir(jax.device_get(state.params), cfg.init_from, cfg.tasks)
+            p, init_report = restore_from_model_dir(jax.device_get(state.params), cfg.init_from, cfg.tasks, heads)
             state = TrainState.create(p, tx, cfg.seed)
             state = jax.device_put(state, state_sh)
             if main:
@@ -415,9 +474,13 @@ def train(
                 mean["skipped_total"] = skipped
                 log.write(step, "train", mean)
                 last_train = mean
-                post = {"loss": f"{mean[cfg.tasks[0] + '/loss']:.3f}", "epe": f"{mean[cfg.tasks[0] + '/epe']:.3f}"}
+                first = cfg.tasks[0]
+                post = {"loss": f"{mean[first + '/loss']:.3f}"}
+                if f"{first}/epe" in mean:  # a custom loss may report no aux metrics
+                    post["epe"] = f"{mean[first + '/epe']:.3f}"
                 if len(cfg.tasks) > 1:
-                    post["d_epe"] = f"{mean['disparity/epe']:.3f}"
+                    key = "disparity/epe" if "disparity/epe" in mean else "disparity/loss"
+                    post["d_" + key.split("/")[1]] = f"{mean[key]:.3f}"
                 post["sps"] = f"{mean['samples_per_s']:.1f}"
                 bar.set_postfix(post)
                 window, t_window = [], time.perf_counter()
@@ -473,25 +536,13 @@ def train(
         "skipped_updates": skipped,
     }
     if main:
-        _write_json_atomic(workdir / "summary.json", _jsonable(summary))
+        write_json_atomic(workdir / "summary.json", summary, sort_keys=True, finite=True)
     return summary
 
 
 def _export_meta(cfg: TrainConfig, step: int, val: dict) -> dict:
     return {"source": "ematch-jax train", "step": step, "mode": cfg.mode, "recipe": cfg.recipe,
             "workdir": str(Path(cfg.workdir).absolute()), "val": val}
-
-
-def _jsonable(x):
-    if isinstance(x, dict):
-        return {k: _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, (np.floating, np.integer)):
-        return x.item()
-    if isinstance(x, float) and not np.isfinite(x):
-        return str(x)
-    return x
 
 
 def _say(main: bool, msg: str) -> None:

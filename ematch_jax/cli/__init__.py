@@ -1,0 +1,57 @@
+"""The ``ematch-jax`` console script (also ``python -m ematch_jax``).
+
+Subcommands live in :mod:`ematch_jax.cli`, one module each; only the chosen one is imported.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+# name -> (module, one-line help)
+COMMANDS: dict[str, tuple[str, str]] = {
+    "demo": ("ematch_jax.cli.demo", "synthesise data, train the tiny unified model, evaluate, draw pictures"),
+    "synth": ("ematch_jax.cli.synth", "write synthetic DSEC-format stereo event sequences"),
+    "show-voxels": ("ematch_jax.cli.show_voxels", "draw the voxel grids of one DSEC-format sample"),
+    "cache-voxels": ("ematch_jax.cli.cache_voxels", "precompute voxel grids of a DSEC-format set"),
+    "import-official": ("ematch_jax.cli.import_official", "convert a released PyTorch .pth to an Orbax checkpoint (no torch)"),
+    "predict": ("ematch_jax.cli.predict", "run a checkpoint on voxels, a DSEC sequence or a raw events.h5"),
+    "train": ("ematch_jax.cli.train", "train flow, disparity or unified models"),
+    "eval": ("ematch_jax.cli.evaluate", "evaluate a checkpoint on a DSEC-format split"),
+    "submit": ("ematch_jax.cli.submit", "write a DSEC test-set submission"),
+    "check-submission": ("ematch_jax.cli.check_submission", "check a DSEC submission against the benchmark's rules"),
+}
+
+
+def _top_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="ematch-jax",
+        description="EMatch in JAX: event-based optical flow and stereo disparity.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="commands:\n" + "\n".join(f"  {k:<18}{v[1]}" for k, v in COMMANDS.items()),
+    )
+    p.add_argument("command", choices=sorted(COMMANDS), metavar="COMMAND", help="one of the commands below")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] not in COMMANDS:
+        _top_parser().parse_args(argv[:1] or ["--help"])
+        return 2
+    name = argv[0]
+    keep_freed_memory()  # before JAX starts its threads: see ematch_jax.kernels.host_memory
+    module_name, help_text = COMMANDS[name]
+    module = importlib.import_module(module_name)
+    parser = argparse.ArgumentParser(prog=f"ematch-jax {name}", description=help_text)
+    module.add_arguments(parser)
+    args = parser.parse_args(argv[1:])
+    try:
+        return int(module.run(args) or 0)
+    except UserFacingError as e:  # clear message, no traceback
+        print(f"ematch-jax {name}: error: {e}", file=sys.stderr)
+        return 1
+
+
+from ematch_jax.errors import UserFacingError  # noqa: E402
+from ematch_jax.kernels.host_memory import keep_freed_memory  # noqa: E402

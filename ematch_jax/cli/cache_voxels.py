@@ -1,0 +1,60 @@
+"""``ematch-jax cache-voxels``: precompute the voxel grids (and ground truth) of a DSEC-format set.
+
+``ematch-jax cache-voxels --data DIR --task flow|disparity|both --split train --out CACHE_DIR``
+writes one ``.npy`` per sample (layout and exactness: :mod:`ematch_jax.data.cache`); rerunning it
+resumes, and a cache built with other ``--bins`` / ``--dt-ms`` / ``--dtype`` is rebuilt. Training
+and evaluation read it with ``--cache-dir CACHE_DIR`` (``DSECFlow(..., cache_dir=CACHE_DIR)``).
+"""
+from __future__ import annotations
+
+HELP = "precompute voxel grids of a DSEC-format set"
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("--data", required=True, metavar="DIR", help="DSEC-format root (real or synthetic)")
+    parser.add_argument("--task", choices=("flow", "disparity", "both"), default="both", help="default both")
+    parser.add_argument("--split", choices=("train", "val", "test", "all"), default="train",
+                        help="which samples (default train; 'all' = train, val and test)")
+    parser.add_argument("--out", required=True, metavar="CACHE_DIR", help="cache folder (created)")
+    parser.add_argument("--bins", type=int, default=15, help="voxel bins (default 15)")
+    parser.add_argument("--dt-ms", type=int, default=100, help="window length in ms (default 100)")
+    parser.add_argument("--dtype", choices=("float32", "float16"), default="float32",
+                        help="storage type (float32 exact, float16 half the size; default float32)")
+    parser.add_argument("--sequences", nargs="+", metavar="SEQ", help="only these sequences")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def run(args) -> int:
+    from ematch_jax.data.cache import build_cache
+    from ematch_jax.data.dsec import dataset_class, list_sequences
+    from ematch_jax.errors import DataError, UserFacingError
+
+    if args.bins < 1 or args.dt_ms < 1:
+        raise UserFacingError(f"--bins and --dt-ms must be positive, got {args.bins}, {args.dt_ms}")
+    tasks = ("flow", "disparity") if args.task == "both" else (args.task,)
+    splits = ("train", "val", "test") if args.split == "all" else (args.split,)
+    total = {"written": 0, "skipped": 0, "total": 0}
+    for task in tasks:
+        cls = dataset_class(task)
+        for split in splits:
+            seqs = None
+            if args.sequences:
+                try:
+                    avail = set(list_sequences(args.data, task, split))
+                except DataError:
+                    avail = set()
+                seqs = [s for s in args.sequences if s in avail]
+                if not seqs:
+                    continue
+            try:
+                ds = cls(args.data, split, sequences=seqs, bins=args.bins, dt_us=args.dt_ms * 1000)
+            except DataError:
+                if args.split == "all" and split == "test":
+                    print(f"cache-voxels: {task}: no test split in {args.data}, skipped")
+                    continue
+                raise
+            st = build_cache(ds, args.out, dtype=args.dtype, progress=not args.no_progress)
+            for k in total:
+                total[k] += st[k]
+    print(f"cache-voxels: {total['written']} samples written, {total['skipped']} already cached -> {args.out}")
+    return 0

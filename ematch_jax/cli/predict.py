@@ -1,0 +1,176 @@
+"""``ematch-jax predict``: run a model directory on voxels, a DSEC sequence or a raw events.h5.
+
+Exactly one input mode:
+
+* ``--voxels IN.npz --out OUT.npz``: ``IN.npz`` holds ``v0``, ``v1`` ``(B, H, W, bins)`` (flow:
+  reference / target; disparity: left / right); ``OUT.npz`` receives ``flow (B, H, W, 2)`` or
+  ``disparity (B, H, W)``, and with ``--all-predictions`` also ``preds`` ``(N, B, H, W, 2)`` /
+  ``(N, B, H, W)``.
+* ``--data DIR --split NAME [--sequence SEQ] --out DIR``: a DSEC-format split
+  (``ematch_jax.cli.predict_dsec.run_dsec``).
+* ``--events-h5 FILE [--events-h5-right FILE] --t0 US --t1 US ... --out ...``: raw DSEC event files
+  (``ematch_jax.cli.predict_dsec.run_events``).
+"""
+from __future__ import annotations
+
+import argparse
+
+from ematch_jax.cli.options import add_ops_argument, ops_from_args
+
+HELP = "run a checkpoint on voxels, a DSEC sequence or a raw events.h5"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--checkpoint", required=True, metavar="DIR",
+                        help="model directory (from import-official or training's export)")
+    parser.add_argument("--task", required=True, choices=("flow", "disparity"))
+    parser.add_argument("--out", required=True, metavar="PATH",
+                        help="output: OUT.npz with --voxels, a folder with --data / --events-h5")
+    parser.add_argument("--all-predictions", action="store_true",
+                        help="also write the N training-mode predictions as 'preds'")
+    parser.add_argument("--x64", action="store_true", help="compute in float64 (slow; for parity checks)")
+    add_ops_argument(parser)
+    parser.add_argument("--batch-size", type=int, default=0, metavar="N",
+                        help="samples per forward pass (default: all at once in --voxels mode)")
+
+    g = parser.add_argument_group("voxel mode")
+    g.add_argument("--voxels", metavar="IN.npz", help="npz with v0, v1 (B, H, W, bins)")
+
+    g = parser.add_argument_group("DSEC mode")
+    g.add_argument("--data", metavar="DIR", help="DSEC-format root folder")
+    g.add_argument("--split", default="test", metavar="NAME", help="train, val or test (default test)")
+    g.add_argument("--sequence", metavar="SEQ", help="sequence name (default: every sequence of the split)")
+    g.add_argument("--max-samples", type=int, metavar="N", help="at most N samples per sequence")
+    g.add_argument("--no-pictures", action="store_true", help="write the .npz predictions only, no pictures")
+
+    g = parser.add_argument_group("raw events mode")
+    g.add_argument("--events-h5", metavar="FILE", help="events.h5 (left camera / flow camera)")
+    g.add_argument("--events-h5-right", metavar="FILE", help="right camera events.h5 (disparity)")
+    g.add_argument("--t0", type=int, metavar="US", help="window start, microseconds on the ground-truth clock (file t + t_offset)")
+    g.add_argument("--t1", type=int, metavar="US", help="window end, microseconds")
+    g.add_argument("--t0-target", type=int, metavar="US", help="flow: target window start (default: the window right after [t0, t1))")
+    g.add_argument("--t1-target", type=int, metavar="US", help="flow: target window end")
+    g.add_argument("--rectify-map", metavar="FILE", help="rectify_map.h5 of the camera")
+    g.add_argument("--height", type=int, default=480, help="sensor height (default 480)")
+    g.add_argument("--width", type=int, default=640, help="sensor width (default 640)")
+
+
+def _mode(args) -> str:
+    from ematch_jax.errors import UserFacingError
+
+    chosen = [name for name, flag in (("voxels", args.voxels), ("dsec", args.data), ("events", args.events_h5))
+              if flag is not None]
+    if len(chosen) != 1:
+        raise UserFacingError(
+            "choose exactly one input: --voxels IN.npz, --data DIR or --events-h5 FILE"
+            + (f" (got {', '.join('--' + {'voxels': 'voxels', 'dsec': 'data', 'events': 'events-h5'}[c] for c in chosen)})"
+               if chosen else ""))
+    return chosen[0]
+
+
+def read_voxels_npz(path, bins: int | None = None):
+    """``(v0, v1)`` from an npz, checked: both present, ``(B, H, W, bins)``, equal, finite.
+    Any problem raises :class:`DataError` naming the file."""
+    import zipfile
+
+    import numpy as np
+
+    from ematch_jax.errors import DataError
+
+    try:
+        with open(path, "rb") as f:
+            head = f.read(4)
+        if head[:2] != b"PK":  # np.load would call any other file "pickled data"
+            raise DataError(f"{path}: not an .npz archive (expected a zip of .npy arrays, as np.savez(path, v0=..., "
+                            f"v1=...) writes{'; the file is empty' if not head else ''})")
+        with np.load(path, allow_pickle=False) as z:
+            keys = list(z.files)
+            missing = [k for k in ("v0", "v1") if k not in keys]
+            if missing:
+                raise DataError(f"{path}: missing {' and '.join(missing)} (it holds: {', '.join(keys) or 'nothing'})")
+            v0, v1 = z["v0"], z["v1"]
+    except FileNotFoundError:
+        raise DataError(f"{path}: no such file") from None
+    except IsADirectoryError:
+        raise DataError(f"{path}: is a folder, expected an .npz file") from None
+    except DataError:
+        raise
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as e:
+        raise DataError(f"{path}: cannot read as .npz ({e})") from None
+    for key, v in (("v0", v0), ("v1", v1)):
+        if v.dtype.kind not in "fiu":
+            raise DataError(f"{path}: {key} has dtype {v.dtype}, expected float")
+        if v.ndim != 4 or (bins is not None and v.shape[-1] != bins):
+            hint = " (NCHW? transpose to NHWC)" if v.ndim == 4 and bins and v.shape[1] == bins else ""
+            raise DataError(f"{path}: {key} has shape {v.shape}, expected (B, H, W, {bins or 'bins'}){hint}")
+        bad = int(v.size - np.count_nonzero(np.isfinite(v)))
+        if bad:
+            raise DataError(f"{path}: {key} holds {bad} non-finite values (NaN or inf)")
+    if v0.shape != v1.shape:
+        raise DataError(f"{path}: v0 {v0.shape} and v1 {v1.shape} differ in shape")
+    return v0, v1
+
+
+def write_npz_atomic(path, **arrays) -> None:
+    """``np.savez`` to a temporary sibling, then ``os.replace`` onto ``path``."""
+    import os
+    import uuid
+    from pathlib import Path
+
+    import numpy as np
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.parent / f".{path.name}.tmp-{uuid.uuid4().hex[:8]}"
+    try:
+        with open(tmp, "wb") as f:
+            np.savez(f, **arrays)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def run_voxels(args) -> int:
+    import time
+
+    import numpy as np
+
+    from ematch_jax.errors import DataError
+    from ematch_jax.eval.predictor import Predictor
+
+    t0 = time.perf_counter()
+    predictor = Predictor.from_checkpoint(args.checkpoint, x64=args.x64, ops=ops_from_args(args))
+    if args.task not in predictor.tasks:
+        raise DataError(f"{args.checkpoint}: this model has no {args.task!r} head (its tasks: {', '.join(predictor.tasks)})")
+    v0, v1 = read_voxels_npz(args.voxels, predictor.cfg.bins)
+    b = v0.shape[0]
+    step = args.batch_size if args.batch_size and args.batch_size > 0 else b
+    chunks = []
+    for i in range(0, b, step):
+        try:
+            chunks.append(predictor(v0[i:i + step], v1[i:i + step], task=args.task,
+                                    all_predictions=args.all_predictions))
+        except DataError as e:
+            raise DataError(f"{args.voxels}: {e}") from None
+    out = {args.task: np.concatenate([c[args.task] for c in chunks], axis=0)}
+    if args.all_predictions:
+        out["preds"] = np.concatenate([c["preds"] for c in chunks], axis=1)
+    write_npz_atomic(args.out, **out)
+    shapes = ", ".join(f"{k} {v.shape}" for k, v in out.items())
+    print(f"predict: {b} sample(s) {v0.shape[1]}x{v0.shape[2]} -> {args.out} ({shapes}) "
+          f"in {time.perf_counter() - t0:.1f} s")
+    return 0
+
+
+def run(args) -> int:
+    mode = _mode(args)
+    # --x64: the Predictor runs its model inside jax.enable_x64(True) (scoped, so that an in-process
+    # caller such as a test suite is left in float32)
+    if mode == "voxels":
+        return run_voxels(args)
+    from ematch_jax.cli import predict_dsec
+
+    if mode == "dsec":
+        return int(predict_dsec.run_dsec(args) or 0)
+    return int(predict_dsec.run_events(args) or 0)

@@ -1,0 +1,60 @@
+"""``ematch-jax show-voxels``: draw the voxel grids (and the ground truth) of one DSEC-format sample.
+
+Top row: both voxel grids summed over their bins (positive red, negative blue) and the ground truth
+(flow in the colour wheel, disparity in a colour map with its scale in px). With ``--bins-grid`` also
+every bin of the first grid on its own (oldest first).
+"""
+from __future__ import annotations
+
+import argparse
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--data", required=True, metavar="DIR", help="DSEC-format root (real or synthetic)")
+    p.add_argument("--task", choices=("flow", "disparity"), default="flow", help="default flow")
+    p.add_argument("--split", default="train", help="train, val or test (default train)")
+    p.add_argument("--sequence", metavar="SEQ", help="only this sequence (index counts within it)")
+    p.add_argument("--index", type=int, default=0, help="sample index (default 0)")
+    p.add_argument("--bins", type=int, default=15, help="voxel bins (default 15)")
+    p.add_argument("--bins-grid", action="store_true", help="also draw every bin of the first grid")
+    p.add_argument("--out", required=True, metavar="PNG", help="picture to write")
+
+
+def run(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    import numpy as np
+
+    from ematch_jax.data.dsec import dataset_class
+    from ematch_jax.errors import DataError, UserFacingError
+    from ematch_jax.eval.viz import Tile, sample_tiles, voxel_bins_grid, write_panel
+
+    data = Path(args.data)
+    if not data.is_dir():
+        raise DataError(f"{data}: data directory not found")
+    if args.bins < 1:
+        raise UserFacingError(f"--bins must be >= 1, got {args.bins}")
+    cls = dataset_class(args.task)
+    ds = cls(data, args.split, sequences=[args.sequence] if args.sequence else None, bins=args.bins)
+    n = len(ds)
+    if n == 0:
+        raise DataError(f"{data}: no {args.task} samples in split {args.split!r}"
+                        + (f" for sequence {args.sequence!r}" if args.sequence else ""))
+    if not 0 <= args.index < n:
+        raise UserFacingError(f"--index {args.index} out of range: split {args.split!r} has {n} {args.task} samples "
+                              f"(0..{n - 1})")
+    item = ds[args.index]
+    gt = item.get(args.task)
+    valid = item.get("valid") if gt is not None else None
+    tiles = sample_tiles(args.task, item["v0"], item["v1"], gt=gt, valid=valid)
+    if args.bins_grid:
+        tiles.append(Tile(f"{'reference' if args.task == 'flow' else 'left'}: bins 0..{args.bins - 1}",
+                          rgb=voxel_bins_grid(item["v0"], cols=min(5, args.bins))))
+    seq = item.get("sequence", "")
+    stamps = ", ".join(f"{k}={np.asarray(item[k]).item()}" for k in ("t_from_us", "t_to_us", "t_us", "file_index")
+                       if item.get(k) is not None)
+    out = write_panel(args.out, tiles, title=f"{seq} #{args.index} ({stamps})" if stamps else f"{seq} #{args.index}")
+    v0 = np.asarray(item["v0"])
+    print(f"show-voxels: {seq} #{args.index}, voxels {v0.shape}, "
+          f"{int(np.count_nonzero(v0))} non-zero cells -> {out}")
+    return 0

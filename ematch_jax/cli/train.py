@@ -1,0 +1,90 @@
+"""``ematch-jax train``: train flow, disparity or unified models (resume by rerunning the same command).
+
+Examples::
+
+    ematch-jax synth data/synth --sequences 6 --height 96 --width 128
+    ematch-jax train --data data/synth --task unified --recipe tiny --workdir runs/tiny_unified
+    ematch-jax train --data DSEC --task flow --recipe paper-stage1 --workdir runs/flow_s1
+    ematch-jax train --data DSEC --task flow --recipe paper-stage2 --workdir runs/flow_s2 \\
+        --init-from runs/flow_s1/export/last
+    ematch-jax train ... --set model.remat=true --set model.dtype=bfloat16 --set lr=2e-4
+
+Outputs in the workdir: ``config.json``, ``checkpoints/``, ``export/{last,best}`` (model directories
+for ``eval``/``predict``), ``metrics.jsonl``, ``tensorboard/``, ``summary.json``.
+"""
+from __future__ import annotations
+
+import argparse
+
+from ematch_jax.cli.options import OPS_HELP
+
+HELP = "train flow, disparity or unified models"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--data", required=True, help="DSEC-format data folder (real DSEC or `ematch-jax synth` output)")
+    parser.add_argument("--task", required=True, choices=["flow", "disparity", "unified"], help="what to train")
+    parser.add_argument("--recipe", default="tiny", choices=["tiny", "paper-stage1", "paper-stage2"],
+                        help="preset of every training setting (default: tiny)")
+    parser.add_argument("--workdir", required=True, help="run folder: checkpoints, logs, exports; rerun to resume")
+    parser.add_argument("--init-from", default=None, metavar="MODEL_DIR",
+                        help="initialise from a model directory (import-official output or another run's export/last): "
+                             "shared encoder/attention/upsampler and matching heads; missing heads start fresh")
+    parser.add_argument("--steps", type=int, default=None, help="training steps (overrides the recipe)")
+    parser.add_argument("--batch-size", type=int, default=None, help="global batch size (overrides the recipe)")
+    parser.add_argument("--cache-dir", default=None, help="voxel cache folder (from `ematch-jax cache-voxels`)")
+    parser.add_argument("--seed", type=int, default=None, help="seed of data order, augmentation and initialisation")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                        help="override any training setting (e.g. lr=1e-4, crop=96x128, val_every=0) or model "
+                             "field (model.use_sca=false, model.remat=true, model.dtype=bfloat16); repeatable")
+    parser.add_argument("--num-devices", type=int, default=None, help="devices of the data-parallel mesh (default: all)")
+    parser.add_argument("--multihost", action="store_true",
+                        help="multi-process run: call jax.distributed.initialize() (also EMATCH_MULTIHOST=1)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--ops", choices=("auto", "cpu", "xla"), default=None,
+                        help=OPS_HELP.replace("the run's outputs", "the workdir's config.json and ops.json") + "; same as --set ops=...")
+    parser.add_argument("--print-config", action="store_true", help="print the resolved config and exit")
+
+
+def run(args) -> int:
+    import json
+
+    from ematch_jax.errors import UserFacingError
+    from ematch_jax.train.recipes import apply_overrides, get_recipe
+
+    kw = {"mode": args.task, "data": args.data, "workdir": args.workdir}
+    if args.init_from:
+        kw["init_from"] = args.init_from
+    for name in ("steps", "batch_size", "cache_dir", "seed", "num_devices", "ops"):
+        value = getattr(args, name)
+        if value is not None:
+            kw[name] = value
+    if args.multihost:
+        kw["multihost"] = True
+    if args.no_progress:
+        kw["progress"] = False
+    try:
+        cfg = apply_overrides(get_recipe(args.recipe, **kw), args.overrides)
+        model_cfg = cfg.model_config()
+    except (TypeError, ValueError) as e:
+        raise UserFacingError(str(e)) from None
+    if args.print_config:
+        print(json.dumps({"train": cfg.to_dict(), "model": model_cfg.to_dict()}, indent=2, sort_keys=True))
+        return 0
+    if args.recipe == "paper-stage2" and not cfg.init_from:
+        import sys
+
+        print("note: paper-stage2 normally starts from stage 1 (--init-from RUN/export/last)", file=sys.stderr)
+
+    from ematch_jax.train.trainer import train
+
+    summary = train(cfg)
+    final = summary.get("final") or {}
+    parts = [f"{k}={v:.4g}" for k, v in final.items() if k.endswith(("/loss", "/epe")) and isinstance(v, float)]
+    print(f"trained {summary['mode']} to step {summary['steps']} in {summary['workdir']}"
+          + (f" ({', '.join(parts)})" if parts else ""))
+    if summary.get("val"):
+        print("validation: " + ", ".join(f"{k}={v:.4g}" for k, v in summary["val"].items() if isinstance(v, float)))
+    for name, path in summary.get("exports", {}).items():
+        print(f"export {name}: {path}")
+    return 0

@@ -1,0 +1,284 @@
+"""Model directories: an :class:`~ematch_jax.model.EMatchConfig` plus its parameters.
+
+Layout of a model directory (what ``import-official`` and training's export write)::
+
+    DIR/config.json   {"format": "ematch-jax-model", "format_version": 1,
+                       "config": EMatchConfig.to_dict(), "num_parameters": N,
+                       "metadata": {...}}      # e.g. source file, step, task metrics
+    DIR/params/       Orbax ``StandardCheckpointer`` tree of the model's state
+                      (``nnx.to_pure_dict(nnx.state(model))``: float32 arrays, NNX layouts)
+
+A directory is written whole into a hidden sibling first and renamed into place, so an existing
+model directory is only replaced once the new one is complete; a folder that is not a model
+directory is never overwritten.
+"""
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import os
+import shutil
+import uuid
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ematch_jax.errors import CheckpointError
+from ematch_jax.io.files import jsonable
+
+__all__ = [
+    "save_model", "load_model", "load_params", "read_config", "is_model_directory",
+    "flatten_params",
+]
+
+FORMAT = "ematch-jax-model"
+FORMAT_VERSION = 1
+CONFIG_FILE = "config.json"
+PARAMS_DIR = "params"
+
+
+# ------------------------------------------------------------------------------------------ helpers
+
+
+def _to_pure(params) -> dict:
+    """A Module, an ``nnx.State`` or a nested dict -> nested dict of arrays."""
+    import jax
+    from flax import nnx
+
+    if isinstance(params, nnx.Module):
+        params = nnx.state(params)
+    is_var = lambda x: isinstance(x, nnx.Variable)  # noqa: E731
+    if isinstance(params, nnx.State) or any(is_var(x) for x in jax.tree.leaves(params, is_leaf=is_var)):
+        params = nnx.to_pure_dict(params)
+    if not isinstance(params, dict):
+        raise TypeError(f"params must be an nnx.Module, nnx.State or dict, got {type(params).__name__}")
+    return params
+
+
+def flatten_params(tree, prefix: str = "") -> dict[str, Any]:
+    """``{'a/b/0/kernel': array}`` of a nested dict (keys stringified, so int list indices and
+    their restored string forms compare equal)."""
+    out: dict[str, Any] = {}
+    for k, v in tree.items():
+        path = f"{prefix}{k}"
+        if isinstance(v, dict):
+            out.update(flatten_params(v, path + "/"))
+        else:
+            out[path] = v
+    return out
+
+
+def is_model_directory(directory) -> bool:
+    d = Path(directory)
+    return (d / CONFIG_FILE).is_file() and (d / PARAMS_DIR).is_dir()
+
+
+# ---------------------------------------------------------------------------------------------- save
+
+
+def save_model(directory, cfg, params, metadata: dict | None = None, *, overwrite: bool = True) -> Path:
+    """Write a model directory: ``config.json`` (``cfg.to_dict()`` + ``metadata``) and ``params/``.
+
+    ``params``: the model itself, its ``nnx.State`` (``nnx.split(model)[1]``) or the pure dict.
+    The whole directory is built under a temporary sibling name and renamed into place; with
+    ``overwrite`` an existing *model directory* is replaced only after the new one is complete.
+    Any other existing, non-empty path raises :class:`CheckpointError`. Returns the path.
+    """
+    import jax
+    import orbax.checkpoint as ocp
+
+    directory = Path(directory).absolute()
+    if directory.exists():
+        if not directory.is_dir():
+            raise CheckpointError(f"{directory}: exists and is not a directory")
+        if any(directory.iterdir()):
+            if not is_model_directory(directory):
+                raise CheckpointError(f"{directory}: exists, is not empty and is not a model directory; "
+                                      "refusing to overwrite it")
+            if not overwrite:
+                raise CheckpointError(f"{directory}: a model directory already exists there")
+    pure = _to_pure(params)
+    flat = flatten_params(pure)
+    bad = [k for k, v in flat.items() if not np.all(np.isfinite(np.asarray(v, np.float64)))]
+    if bad:
+        raise CheckpointError(f"{directory}: refusing to save non-finite parameters ({', '.join(bad[:5])})")
+    pure = jax.tree.map(lambda x: np.asarray(x), pure)  # host copies; Orbax writes NumPy fine
+
+    directory.parent.mkdir(parents=True, exist_ok=True)
+    tmp = directory.parent / f".{directory.name}.tmp-{uuid.uuid4().hex[:8]}"
+    try:
+        tmp.mkdir()
+        with ocp.StandardCheckpointer() as ckptr:
+            ckptr.save(tmp / PARAMS_DIR, pure)
+            ckptr.wait_until_finished()
+        doc = {
+            "format": FORMAT,
+            "format_version": FORMAT_VERSION,
+            "config": cfg.to_dict(),
+            "num_parameters": int(sum(int(np.prod(np.shape(v))) for v in flat.values())),
+            "metadata": jsonable(dict(metadata or {})),
+            "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        }
+        with open(tmp / CONFIG_FILE, "w") as f:
+            json.dump(doc, f, indent=2, sort_keys=True)
+            f.write("\n")
+        _swap_into_place(tmp, directory)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return directory
+
+
+def _swap_into_place(tmp: Path, directory: Path) -> None:
+    if not directory.exists():
+        os.replace(tmp, directory)
+        return
+    if not any(directory.iterdir()):
+        directory.rmdir()
+        os.replace(tmp, directory)
+        return
+    old = directory.parent / f".{directory.name}.old-{uuid.uuid4().hex[:8]}"
+    os.replace(directory, old)
+    try:
+        os.replace(tmp, directory)
+    except BaseException:
+        os.replace(old, directory)
+        raise
+    shutil.rmtree(old, ignore_errors=True)
+
+
+# ---------------------------------------------------------------------------------------------- load
+
+
+def read_config(directory):
+    """``(cfg, metadata)`` of a model directory; :class:`CheckpointError` when unreadable.
+
+    A config naming a fork's matcher (``register_matcher``) records the module that registered it
+    (``matcher_modules``); that module is imported here when the name is not registered yet, and a
+    failed import is a one-line error naming the module to import.
+    """
+    from ematch_jax.model import EMatchConfig
+
+    d = Path(directory)
+    if not d.exists():
+        raise CheckpointError(f"{d}: no such model directory")
+    path = d / CONFIG_FILE
+    if not path.is_file():
+        raise CheckpointError(f"{d}: not a model directory (no {CONFIG_FILE})")
+    try:
+        doc = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise CheckpointError(f"{path}: corrupt JSON ({e})") from None
+    if not isinstance(doc, dict) or doc.get("format") != FORMAT or "config" not in doc:
+        raise CheckpointError(f"{path}: not an ematch-jax model config (format {doc.get('format') if isinstance(doc, dict) else None!r})")
+    if int(doc.get("format_version", 0)) > FORMAT_VERSION:
+        raise CheckpointError(f"{path}: written by a newer ematch-jax (format version {doc['format_version']})")
+    from ematch_jax.model.matching import MatcherImportError
+
+    try:
+        cfg = EMatchConfig.from_dict(doc["config"])  # imports the modules of recorded fork matchers
+    except MatcherImportError as e:
+        raise CheckpointError(e.message(str(path))) from None
+    except (TypeError, ValueError) as e:
+        raise CheckpointError(f"{path}: invalid model config ({e})") from None
+    return cfg, dict(doc.get("metadata") or {})
+
+
+def load_params(directory) -> dict:
+    """The saved parameter tree of a model directory as a nested dict of float32 jax arrays
+    (list indices as string keys), for partial restores (e.g. cross-task initialisation):
+    compare with :func:`flatten_params` of the target model's ``nnx.to_pure_dict(nnx.state(model))``.
+    """
+    import orbax.checkpoint as ocp
+
+    d = Path(directory)
+    read_config(d)  # a clear error when this is no model directory
+    pdir = (d / PARAMS_DIR).absolute()
+    if not pdir.is_dir():
+        raise CheckpointError(f"{d}: model directory without its {PARAMS_DIR}/ folder")
+    try:
+        with ocp.StandardCheckpointer() as ckptr:
+            tree = ckptr.restore(pdir)
+    except Exception as e:  # Orbax raises many kinds on damaged trees
+        raise CheckpointError(f"{pdir}: cannot restore parameters ({type(e).__name__}: {str(e)[:300]})") from None
+    if not isinstance(tree, dict) or not tree:
+        raise CheckpointError(f"{pdir}: empty or malformed parameter tree")
+    return tree
+
+
+def _mismatch_message(where, expected: dict, got: dict) -> str | None:
+    missing = sorted(set(expected) - set(got))
+    extra = sorted(set(got) - set(expected))
+    shapes = sorted(k for k in set(expected) & set(got) if tuple(np.shape(got[k])) != tuple(expected[k].shape))
+    if not (missing or extra or shapes):
+        return None
+    parts = []
+    if missing:
+        parts.append(f"{len(missing)} missing ({', '.join(missing[:6])}{', ...' if len(missing) > 6 else ''})")
+    if extra:
+        parts.append(f"{len(extra)} unexpected ({', '.join(extra[:6])}{', ...' if len(extra) > 6 else ''})")
+    if shapes:
+        parts.append("mis-shaped: " + ", ".join(
+            f"{k} {tuple(np.shape(got[k]))} vs {tuple(expected[k].shape)}" for k in shapes[:6]))
+    return f"{where}: parameters do not match its config: " + "; ".join(parts)
+
+
+def build_model(cfg, params: dict, *, where: str = "parameters", dtype=None, ops=None):
+    """An ``EMatch(cfg, ops=ops)`` (default ``Ops()``) whose state is ``params`` (nested dict; int or str
+    list keys), built without running the initialisers. Mismatching trees raise :class:`CheckpointError`."""
+    import jax
+    import jax.numpy as jnp
+    from flax import nnx
+
+    from ematch_jax.model import EMatch, Ops
+
+    ops = Ops() if ops is None else ops
+    abstract = nnx.eval_shape(lambda: EMatch(cfg, ops=ops, rngs=nnx.Rngs(0)))
+    graphdef, state = nnx.split(abstract)
+    target = nnx.to_pure_dict(state)
+    expected = flatten_params(target)
+    got = flatten_params(_to_pure(params))
+    msg = _mismatch_message(where, expected, got)
+    if msg:
+        raise CheckpointError(msg)
+    pdtype = jnp.float64 if dtype in ("float64", jnp.float64, np.float64) else None
+
+    def fill(tree, prefix=""):
+        out = {}
+        for k, v in tree.items():
+            path = f"{prefix}{k}"
+            if isinstance(v, dict):
+                out[k] = fill(v, path + "/")
+            else:
+                x = got[path]
+                want = pdtype if (pdtype is not None and jnp.issubdtype(v.dtype, jnp.floating)) else v.dtype
+                if want == jnp.float64 and not jax.config.jax_enable_x64:
+                    raise ValueError("float64 parameters need x64 mode (jax.config.update('jax_enable_x64', True))")
+                out[k] = jnp.asarray(x, dtype=want)
+        return out
+
+    nnx.replace_by_pure_dict(state, fill(target))
+    return nnx.merge(graphdef, state)
+
+
+def load_model(directory, *, dtype=None, ops=None):
+    """``(model, cfg)`` from a model directory, the model built with ``ops`` (default ``Ops()``: plain XLA;
+    ``ematch_jax.kernels.cpu_ops()`` for the CPU kernels).
+
+    The model is created abstractly (``nnx.eval_shape``: no initialiser runs) and filled with the
+    stored parameters. ``dtype`` (e.g. ``'float64'``, ``'bfloat16'``) overrides the config's
+    compute dtype; with ``'float64'`` the parameters are cast to float64 too (needs x64 mode),
+    otherwise they stay float32. A missing or corrupt directory, or parameters that do not fit the
+    config, raise :class:`CheckpointError`.
+    """
+    cfg, _ = read_config(directory)
+    if dtype is not None:
+        dtype = np.dtype(dtype).name if not isinstance(dtype, str) else dtype
+        try:
+            cfg = cfg.replace(dtype=dtype)
+        except ValueError as e:
+            raise CheckpointError(f"{directory}: cannot load with dtype {dtype!r} ({e})") from None
+    params = load_params(directory)
+    model = build_model(cfg, params, where=str(Path(directory) / PARAMS_DIR), dtype=dtype, ops=ops)
+    return model, cfg

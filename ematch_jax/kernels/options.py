@@ -1,0 +1,69 @@
+"""Every choice of the CPU kernels, as one frozen value: what ``cpu_ops(CpuOptions(...))`` builds.
+
+The defaults are what runs fastest on the 2-core x86-64 machines this project is measured on
+(``experiments/benchmarks.py``); the thresholds say where a kernel beats XLA's own program
+(``experiments/bench_winograd.py``, ``bench_conv_grad.py``). A choice here is recorded in the run's
+``config.json`` (``Ops.describe``); nothing else (no module flag, no environment variable) changes it.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+__all__ = ["CpuOptions"]
+
+
+@dataclasses.dataclass(frozen=True)
+class CpuOptions:
+    """Options of :func:`ematch_jax.kernels.cpu_ops`.
+
+    - ``isa``: ``'auto'`` (the best this CPU has), ``'avx512f'`` or ``'avx2'``: which build of the native kernels.
+    - ``threads``: at most this many threads (the caller's and XLA's pool threads) per kernel call.
+    - ``winograd``: float32 3x3 stride-1 'same' convolutions by Winograd's F(2x2, 3x3) where they pay:
+      forward (and input gradient) from ``winograd_min_pixels`` (N H W) and ``winograd_min_channels``
+      (Ci Co), kernel gradient from ``winograd_weight_grad_min_pixels`` and ``..._min_channels``.
+    - ``native_weight_grad``: float32 convolution weight gradients by the native kernel (any size and stride);
+      ``matmul_tn_1x1``: the 1x1 stride-1 ones, the dense layers' and Winograd's 16 products by ``matmul_tn``.
+    - ``native_dense_grad``: the dense layers' input gradients ``dy @ w.T`` by the native kernel.
+    - ``native_attention``: float32 global and window attention by the native kernels (both passes).
+    - ``native_correlation``: the float32 correlation lookup (at most 256 channels) by the native kernel.
+    - ``query_chunk_rows``: where attention is not native (float64), global attention in chunks of this many
+      queries (0: one pass).
+    - ``taps_weight_grad_min_channels``: where the native weight gradient does not run (float64), 'same'
+      stride-1 convolutions with at least this Ci Co (or Co not a multiple of 32) get per-tap GEMM weight gradients.
+    - ``fused_gru_gates``: the ConvGRU's z and r convolutions as one convolution of twice the width.
+    - ``pad_stem_channels``: strided convolutions with fewer input channels than this (the TRN stem's 3) are
+      run with the channels zero-padded to it (XLA:CPU is slow on 3 channels); 0: never.
+    - ``release_position_tables``: the float32 position tables' sines and cosines from MKL's vector math
+      (as the release's PyTorch computes them: bit for bit) where MKL loads, else correctly rounded.
+    """
+
+    isa: str = "auto"
+    threads: int = 16
+    winograd: bool = True
+    winograd_min_pixels: int = 6912
+    winograd_min_channels: int = 32 * 32
+    winograd_weight_grad_min_pixels: int = 1728
+    winograd_weight_grad_min_channels: int = 96 * 96
+    native_weight_grad: bool = True
+    matmul_tn_1x1: bool = True
+    native_dense_grad: bool = True
+    native_attention: bool = True
+    native_correlation: bool = True
+    query_chunk_rows: int = 320
+    taps_weight_grad_min_channels: int = 4096
+    fused_gru_gates: bool = True
+    pad_stem_channels: int = 4
+    release_position_tables: bool = True
+
+    def __post_init__(self):
+        for field in dataclasses.fields(self):
+            value = getattr(self, field.name)
+            want = bool if field.type in ("bool", bool) else int if field.type in ("int", int) else str
+            if want is int and (isinstance(value, bool) or not isinstance(value, int) or value < 0):
+                raise ValueError(f"CpuOptions.{field.name} must be an integer >= 0, got {value!r}")
+            if want is bool and not isinstance(value, bool):
+                raise ValueError(f"CpuOptions.{field.name} must be True or False, got {value!r}")
+        if self.isa not in ("auto", "avx512f", "avx2"):
+            raise ValueError(f"CpuOptions.isa must be 'auto', 'avx512f' or 'avx2', got {self.isa!r}")
+        if self.threads < 1:
+            raise ValueError(f"CpuOptions.threads must be at least 1, got {self.threads}")
