@@ -349,3 +349,69 @@ def test_sequence_without_events_is_named(tmp_path):
     with pytest.raises(DataError, match=r"test_events: no event folder .* flow test timestamps .*: seq_t"):
         list_sequences(root, "flow", "test")
 
+
+
+def test_stale_index_and_unsorted_times(tmp_path):
+    """A monotonic but stale ``ms_to_idx`` and unsorted ``events/t`` are errors naming the file, not wrong windows."""
+    import h5py
+
+    from ematch_jax.data.dsec import read_events
+
+    x, y, t, p = random_events(5, 3000)
+    good = tmp_path / "good.h5"
+    write_events_h5(good, x, y, t, p)
+    t0, t1 = T_OFFSET + 200_000, T_OFFSET + 300_000
+    ref = brute_force((x, y, t, p), t0, t1, rectify_map())
+    np.testing.assert_array_equal(read_events(good, t0, t1, rectify_map=rectify_map())["t"], ref["t"])
+
+    stale = tmp_path / "stale.h5"  # the index of an earlier cut of the recording: shifted by 40 events
+    write_events_h5(stale, x, y, t, p)
+    with h5py.File(stale, "r+") as f:
+        m = f["ms_to_idx"][()]
+        f["ms_to_idx"][...] = np.minimum(m + 40, len(t)).astype(np.uint64)
+    with pytest.raises(DataError, match=r"stale.h5: 'ms_to_idx' does not match 'events/t'"):
+        read_events(stale, t0, t1)
+
+    shuffled = tmp_path / "unsorted.h5"
+    t_bad = t.copy()
+    i = int(np.searchsorted(t, 250_000))
+    t_bad[i], t_bad[i + 5] = t_bad[i + 5] + 1, t_bad[i] - 1
+    write_events_h5(shuffled, x, y, t_bad, p)
+    with pytest.raises(DataError, match=r"unsorted.h5: 'events/t' is not sorted \(event \d+ at"):
+        read_events(shuffled, t0, t1)
+
+
+def test_without_hdf5plugin(tmp_path):
+    """Without hdf5plugin an uncompressed events.h5 reads, and a Blosc-compressed one names its missing filter."""
+    import subprocess
+    import sys
+
+    import h5py
+
+    x, y, t, p = random_events(6, 500)
+    compressed = tmp_path / "blosc.h5"
+    write_events_h5(compressed, x, y, t, p)
+    plain = tmp_path / "plain.h5"
+    with h5py.File(plain, "w") as f:
+        for k, v in {"events/x": x.astype(np.uint16), "events/y": y.astype(np.uint16), "events/t": t.astype(np.uint32),
+                     "events/p": p.astype(np.uint8),
+                     "ms_to_idx": np.searchsorted(t, np.arange(t[-1] // 1000 + 2) * 1000).astype(np.uint64)}.items():
+            f.create_dataset(k, data=v)
+        f.create_dataset("t_offset", data=np.int64(T_OFFSET))
+    code = (
+        "import sys; sys.modules['hdf5plugin'] = None\n"  # import hdf5plugin -> ImportError
+        "from ematch_jax.data.events_h5 import read_events\n"
+        "from ematch_jax.errors import DataError\n"
+        f"ev = read_events({str(plain)!r}, {T_OFFSET}, {T_OFFSET + 100_000})\n"
+        "print('plain', len(ev['t']))\n"
+        "try:\n"
+        f"    read_events({str(compressed)!r}, {T_OFFSET}, {T_OFFSET + 100_000})\n"
+        "except DataError as e:\n"
+        "    print('error', e)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    n = int(((t >= 0) & (t < 100_000)).sum())
+    assert f"plain {n}" in out.stdout
+    assert "blosc.h5: 'events/t' is compressed with the HDF5 filter blosc (id 32001), which is not available" \
+        in out.stdout, out.stdout

@@ -3,14 +3,17 @@
 ``events.h5`` (``shared/spec/DATA.md``): ``events/x``, ``events/y`` (uint16), ``events/t`` (uint32,
 microseconds of file time), ``events/p`` (uint8, 0/1), ``ms_to_idx`` (uint64, index of the first
 event with ``t >= ms * 1000``), scalar ``t_offset`` (int64, file time + ``t_offset`` = the clock of
-the ground-truth and timestamp files). Blosc/ZSTD-compressed, hence ``import hdf5plugin``.
+the ground-truth and timestamp files). Blosc/ZSTD-compressed: ``hdf5plugin`` registers the filters
+when it imports; without it uncompressed files still read and a compressed one names its filter.
 
 A window ``[t0, t1)`` (ground-truth clock) is cut exactly: ``ms_to_idx`` bounds each end to one
 millisecond of events, a binary search over that slice finds the exact microsecond, and only the
 window's slice of the four datasets is read. Half-open ``t0 <= t < t1`` as DATA.md says (the
 release's reader also keeps events at ``t == t1``; at DSEC's event rates that is a handful of
 events of ~1e6). A window reaching past either end of the recording is clipped to it, as the
-release does; a window with no overlap at all is an error.
+release does; a window with no overlap at all is an error. What is read is checked: the times
+must be sorted and the window's edges must agree with them (``t[i0-1] < t0 <= t[i0]``,
+``t[i1-1] < t1 <= t[i1]``), so a stale ``ms_to_idx`` is an error, not a wrong voxel grid.
 """
 from __future__ import annotations
 
@@ -22,16 +25,48 @@ import numpy as np
 
 from ematch_jax.errors import DataError
 
-__all__ = ["EventSlicer", "read_events", "read_rectify_map", "rectify_events"]
+__all__ = ["EventSlicer", "read_events", "read_rectify_map", "rectify_events", "missing_filter"]
 
 _EVENT_KEYS = ("events/x", "events/y", "events/t", "events/p")
 
 
 def _h5():
     import h5py
-    import hdf5plugin  # noqa: F401  (registers the Blosc/ZSTD filters)
 
+    try:
+        import hdf5plugin  # noqa: F401  (registers the Blosc/ZSTD filters)
+    except ImportError:  # uncompressed files still read; compressed ones say which filter is missing
+        pass
     return h5py
+
+
+def missing_filter(dataset) -> str | None:
+    """The first compression filter of an h5py ``dataset`` this process cannot decode, as
+    ``"name (id N)"``, or None when every filter is available."""
+    import h5py
+
+    try:
+        plist = dataset.id.get_create_plist()
+        for i in range(plist.get_nfilters()):
+            code, _flags, _values, name = plist.get_filter(i)
+            if not h5py.h5z.filter_avail(code):
+                name = name.decode(errors="replace") if isinstance(name, bytes) else str(name)
+                return f"{name or 'unnamed'} (id {code})"
+    except Exception:  # noqa: BLE001 - a dataset whose filter pipeline cannot be read: report the read error
+        return None
+    return None
+
+
+def read_error(path: Path, f, key: str, e: Exception, what: str = "corrupt file?") -> DataError:
+    """The error for a failed read of ``f[key]``: a missing compression filter by name, else ``what``."""
+    try:
+        filt = missing_filter(f[key])
+    except Exception:  # noqa: BLE001
+        filt = None
+    if filt:
+        return DataError(f"{path}: '{key}' is compressed with the HDF5 filter {filt}, which is not available "
+                         f"here (pip install hdf5plugin)")
+    return DataError(f"{path}: cannot read '{key}' ({what} {e})")
 
 
 def _open_h5(path: Path):
@@ -53,7 +88,7 @@ def read_rectify_map(path: str | os.PathLike) -> np.ndarray:
         try:
             rmap = np.asarray(f["rectify_map"][()], np.float32)
         except (OSError, ValueError, TypeError) as e:
-            raise DataError(f"{path}: cannot read 'rectify_map' ({e})") from None
+            raise read_error(path, f, "rectify_map", e, "") from None
     if rmap.ndim != 3 or rmap.shape[2] != 2 or rmap.shape[0] < 1 or rmap.shape[1] < 1:
         raise DataError(f"{path}: 'rectify_map' has shape {rmap.shape}, expected (H, W, 2)")
     return rmap
@@ -112,6 +147,9 @@ class EventSlicer:
             else:
                 self._t_first_file = self._t_last_file = 0
         except (OSError, ValueError, TypeError, IndexError) as e:
+            for key in ("events/t", "ms_to_idx", "t_offset"):
+                if missing_filter(f[key]):
+                    raise read_error(self.path, f, key, e) from None
             raise DataError(f"{self.path}: corrupt event file ({e})") from None
         if self.ms_to_idx.size == 0 or np.any(np.diff(self.ms_to_idx) < 0) or self.ms_to_idx[-1] > self.num_events:
             raise DataError(f"{self.path}: 'ms_to_idx' is empty, not monotonic or points past the "
@@ -154,10 +192,38 @@ class EventSlicer:
 
     # -- slicing -----------------------------------------------------------------------------------
     def _read(self, key: str, a: int, b: int) -> np.ndarray:
+        f = self._handle()
         try:
-            return self._handle()[key][a:b]
+            return f[key][a:b]
         except (OSError, ValueError, TypeError) as e:
-            raise DataError(f"{self.path}: cannot read '{key}'[{a}:{b}] (corrupt file? {e})") from None
+            raise read_error(self.path, f, key, e) from None
+
+    def _unsorted(self, t: np.ndarray, start: int) -> None:
+        """Error when the times ``t`` read from event ``start`` on are not sorted."""
+        if t.size > 1:
+            bad = np.flatnonzero(t[1:] < t[:-1])
+            if bad.size:
+                k = int(bad[0])
+                raise DataError(f"{self.path}: 'events/t' is not sorted (event {start + k + 1} at {int(t[k + 1])} us "
+                                f"follows {int(t[k])} us)")
+
+    def _check_edges(self, t: np.ndarray, i0: int, i1: int, t0: int, t1: int) -> None:
+        """The window ``[i0, i1)`` (times ``t``) must be exactly the events in ``[t0, t1)`` (file time)."""
+        self._unsorted(t, i0)
+        edges = []
+        if t.size:
+            edges += [(i0, int(t[0]), int(t[0]) >= t0), (i1 - 1, int(t[-1]), int(t[-1]) < t1)]
+        if i0 > 0:
+            before = int(self._read("events/t", i0 - 1, i0)[0])
+            edges.append((i0 - 1, before, before < t0))
+        if i1 < self.num_events:
+            after = int(self._read("events/t", i1, i1 + 1)[0])
+            edges.append((i1, after, after >= t1))
+        for i, ti, ok in edges:
+            if not ok:
+                raise DataError(f"{self.path}: 'ms_to_idx' does not match 'events/t' (event {i} at {ti} us falls on "
+                                f"the wrong side of the window [{t0}, {t1}) us, file time); stale index or unsorted "
+                                f"events")
 
     def index_of(self, t_file_us: int) -> int:
         """Index of the first event with file time ``t >= t_file_us`` (``num_events`` if none)."""
@@ -174,6 +240,7 @@ class EventSlicer:
         if hi <= lo:
             return lo
         ts = self._read("events/t", lo, hi)
+        self._unsorted(ts, lo)
         return lo + int(np.searchsorted(ts, t_file_us, side="left"))
 
     def window_indices(self, t0_us: int, t1_us: int) -> tuple[int, int]:
@@ -199,6 +266,7 @@ class EventSlicer:
             y = self._read("events/y", i0, i1)
             t = self._read("events/t", i0, i1)
             p = self._read("events/p", i0, i1)
+            self._check_edges(t, i0, i1, int(t0_us) - self.t_offset, int(t1_us) - self.t_offset)
         t = t.astype(np.int64) + self.t_offset
         p = np.where(p > 0, 1, -1).astype(np.int8)
         if rectify and self.rectify_map is not None:

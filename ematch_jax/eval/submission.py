@@ -112,10 +112,9 @@ def expected_size(data_root: str | os.PathLike, task: str, sequences: Iterable[s
                      root / "test_events" / seq / "events" / "rectify_map.h5"):
             if cand.is_file():
                 try:
-                    import h5py
-                    import hdf5plugin  # noqa: F401  (compressed maps)
+                    from ematch_jax.data.events_h5 import _h5
 
-                    with h5py.File(cand, "r") as f:
+                    with _h5().File(cand, "r") as f:
                         shape = f["rectify_map"].shape
                 except Exception as e:  # noqa: BLE001
                     raise DataError(f"{cand}: cannot read dataset 'rectify_map' ({e})") from e
