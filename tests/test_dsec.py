@@ -415,3 +415,27 @@ def test_without_hdf5plugin(tmp_path):
     assert f"plain {n}" in out.stdout
     assert "blosc.h5: 'events/t' is compressed with the HDF5 filter blosc (id 32001), which is not available" \
         in out.stdout, out.stdout
+
+
+def test_ground_truth_of_the_wrong_size(tmp_path, tiny):
+    """A ground-truth PNG whose size is not the sequence's frame: an error naming the PNG, when read and when
+    cached (nothing is cached from it), not a traceback later in training."""
+    import shutil
+
+    from ematch_jax.data.cache import build_cache
+    from ematch_jax.data.dsec import DSECDisparity, DSECFlow
+    from ematch_jax.data.gt_png import write_disparity_png, write_flow_png
+
+    root = tmp_path / "d"
+    shutil.copytree(tiny[0], root)
+    flow_png = root / "train_optical_flow" / "seq_a" / "flow" / "forward" / "000010.png"
+    write_flow_png(flow_png, np.zeros((H, W + 8, 2)))
+    disp_png = root / "train_disparity" / "seq_a" / "disparity" / "event" / "000002.png"
+    write_disparity_png(disp_png, np.ones((H - 4, W)))
+    flow, disp = DSECFlow(root, "train", sequences=["seq_a"]), DSECDisparity(root, "train", sequences=["seq_a"])
+    assert flow.ground_truth(0)["flow"].shape == (H, W, 2)  # the intact ones still read
+    with pytest.raises(DataError, match=rf"000010.png: ground truth is {W + 8}x{H} but the sequence's frame is {W}x{H}"):
+        flow[1]
+    with pytest.raises(DataError, match=rf"000002.png: ground truth is {W}x{H - 4} but the sequence's frame is {W}x{H}"):
+        build_cache(disp, tmp_path / "cache", progress=False, log=None)
+    assert not list((tmp_path / "cache").rglob("000001.gt.npy"))

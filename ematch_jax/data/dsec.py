@@ -256,7 +256,13 @@ class _DSECBase:
         path = gts[self._row_of[i]]
         if self.split == "test" and not path.is_file():
             return None
-        return self._decode_gt(path)
+        gt = self._decode_gt(path)
+        h, w = self.frame_size(self._seq_of[i])
+        if gt["valid"].shape != (h, w):
+            gh, gw = gt["valid"].shape
+            raise DataError(f"{path}: ground truth is {gw}x{gh} but the sequence's frame is {w}x{h} "
+                            f"(its rectify_map.h5)")
+        return gt
 
     def _norm(self, i) -> int:
         i = int(i)
@@ -310,6 +316,10 @@ class _DSECBase:
         if cached is not None:
             item["v0"], item["v1"] = cached["v0"], cached["v1"]
             gt = {k: cached[k] for k in (self.task, "valid") if k in cached}
+            if gt and gt["valid"].shape != item["v0"].shape[:2]:
+                raise DataError(f"{self.cache.gt_path(self.cache_split, seq, row)}: cached ground truth is "
+                                f"{gt['valid'].shape} but the cached voxels are {item['v0'].shape[:2]}; rebuild "
+                                f"the cache with ematch-jax cache-voxels")
             if not gt:
                 gt = self.ground_truth(i)
         else:
