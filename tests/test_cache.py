@@ -27,7 +27,9 @@ def test_cache_roundtrip_resume_and_readers(root, tmp_path, capsys):
                  "--bins", "5", "--no-progress"]) == 0
     assert "7 samples written" in capsys.readouterr().out  # 3 flow + 4 disparity of seq_a
     head = json.loads((out / "flow" / "cache.json").read_text())
-    assert head == {"format": 1, "task": "flow", "bins": 5, "dt_us": 100_000, "dtype": "float32"}
+    assert {k: v for k, v in head.items() if k != "sources"} == \
+        {"format": 2, "task": "flow", "bins": 5, "dt_us": 100_000, "dtype": "float32"}
+    assert sorted(head["sources"]) == ["train/seq_a"]
     files = sorted(p.name for p in (out / "flow" / "train" / "seq_a").iterdir())
     assert files == ["000000.gt.npy", "000000.npy", "000001.gt.npy", "000001.npy", "000002.gt.npy", "000002.npy"]
     assert not list(out.rglob("*.tmp*"))
@@ -92,3 +94,56 @@ def test_float16_and_invalidation(root, tmp_path, capsys):
     assert main(["cache-voxels", "--data", str(tmp_path / "nope"), "--task", "flow", "--out", str(out),
                  "--no-progress"]) == 1
     assert "data directory not found" in capsys.readouterr().err
+
+
+def test_cache_of_other_data_is_refused(root, tmp_path, capsys):
+    """A cache made from another dataset (or from this one before its events or ground truth changed) is refused
+    by the readers, naming the sequence; the builder remakes only the sequences whose data changed."""
+    import shutil
+
+    from ematch_jax.data.dsec import DSECDisparity, DSECFlow
+    from ematch_jax.data.gt_png import write_flow_png
+    from test_dsec import random_events, write_events_h5
+
+    out = tmp_path / "cache"
+    assert main(["cache-voxels", "--data", str(root), "--task", "both", "--split", "train", "--out", str(out),
+                 "--bins", "5", "--no-progress"]) == 0
+    moved = tmp_path / "moved"  # the same data elsewhere: the cache still serves it
+    shutil.copytree(root, moved)
+    assert DSECFlow(moved, "train", bins=5, cache_dir=out).cache is not None
+    other = tmp_path / "other"  # same names, other recording and labels
+    write_tiny_dsec(other, train=("seq_a", "seq_b"), test=("seq_t",),
+                    splits={"flow": {"val": ["seq_b"]}, "disparity": {"val": ["seq_b"]}})
+    write_events_h5(other / "train_events" / "seq_a" / "events" / "right" / "events.h5", *random_events(99))
+    write_flow_png(other / "train_optical_flow" / "seq_a" / "flow" / "forward" / "000004.png", np.ones((16, 24, 2)))
+    for cls in (DSECFlow, DSECDisparity):
+        with pytest.raises(DataError, match=r"cache.json: the cached samples of train/seq_a were made from other data"):
+            cls(other, "train", bins=5, cache_dir=out)
+    # the ground truth alone changed: refused too (eval would score against the old labels)
+    write_flow_png(moved / "train_optical_flow" / "seq_a" / "flow" / "forward" / "000004.png", np.ones((16, 24, 2)))
+    with pytest.raises(DataError, match=r"train/seq_a were made from other data than .*moved"):
+        DSECFlow(moved, "train", bins=5, cache_dir=out)
+    # the builder replaces the changed sequence; the fresh cache reads exactly the new data
+    assert main(["cache-voxels", "--data", str(other), "--task", "disparity", "--out", str(out), "--bins", "5",
+                 "--no-progress"]) == 0
+    assert "4 samples written, 0 already cached" in capsys.readouterr().out
+    fresh, raw = DSECDisparity(other, "train", bins=5, cache_dir=out), DSECDisparity(other, "train", bins=5)
+    np.testing.assert_array_equal(fresh[1]["v1"], raw[1]["v1"])
+    np.testing.assert_array_equal(fresh[1]["disparity"], raw[1]["disparity"])
+    # a cache of the earlier format (no fingerprints) is not used
+    head = out / "flow" / "cache.json"
+    head.write_text(json.dumps(dict(json.loads(head.read_text()), format=1)))
+    with pytest.raises(DataError, match="cache was built with format=1 but format=2"):
+        DSECFlow(root, "train", bins=5, cache_dir=out)
+
+
+def test_unknown_sequence_is_an_error(root, tmp_path, capsys):
+    out = tmp_path / "cache"
+    assert main(["cache-voxels", "--data", str(root), "--task", "both", "--split", "all", "--out", str(out),
+                 "--sequences", "seq_a", "seq_x", "--no-progress"]) == 1
+    err = capsys.readouterr().err
+    assert "no sequence seq_x in the both all split(s) (there: seq_a, seq_b, seq_t)" in err
+    assert not out.exists()
+    assert main(["cache-voxels", "--data", str(root), "--task", "flow", "--split", "all", "--out", str(out),
+                 "--sequences", "seq_t", "--bins", "5", "--no-progress"]) == 0  # a name in one split of several
+    assert "3 samples written" in capsys.readouterr().out

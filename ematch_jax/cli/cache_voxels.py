@@ -33,17 +33,26 @@ def run(args) -> int:
         raise UserFacingError(f"--bins and --dt-ms must be positive, got {args.bins}, {args.dt_ms}")
     tasks = ("flow", "disparity") if args.task == "both" else (args.task,)
     splits = ("train", "val", "test") if args.split == "all" else (args.split,)
+    avail: dict[tuple[str, str], set[str]] = {}
+    if args.sequences:
+        for task in tasks:
+            for split in splits:
+                try:
+                    avail[task, split] = set(list_sequences(args.data, task, split))
+                except DataError:
+                    avail[task, split] = set()
+        unknown = [s for s in args.sequences if not any(s in a for a in avail.values())]
+        if unknown:
+            known = sorted(set().union(*avail.values()))
+            raise UserFacingError(f"{args.data}: no sequence {', '.join(unknown)} in the {args.task} {args.split} "
+                                  f"split(s) (there: {', '.join(known) or 'none'})")
     total = {"written": 0, "skipped": 0, "total": 0}
     for task in tasks:
         cls = dataset_class(task)
         for split in splits:
             seqs = None
             if args.sequences:
-                try:
-                    avail = set(list_sequences(args.data, task, split))
-                except DataError:
-                    avail = set()
-                seqs = [s for s in args.sequences if s in avail]
+                seqs = [s for s in args.sequences if s in avail[task, split]]
                 if not seqs:
                     continue
             try:

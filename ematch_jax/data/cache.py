@@ -2,7 +2,7 @@
 
 Layout::
 
-    CACHE/<task>/cache.json                        {"format", "task", "bins", "dt_us", "dtype"}
+    CACHE/<task>/cache.json                        {"format", "task", "bins", "dt_us", "dtype", "sources"}
     CACHE/<task>/<train|test>/<seq>/NNNNNN.npy     (2, H, W, bins) v0 and v1, float32 or float16
     CACHE/<task>/<train|test>/<seq>/NNNNNN.gt.npy  flow (H, W, 3) float32 [u, v, valid] or
                                                    disparity (H, W) float32 (0 = invalid)
@@ -18,6 +18,12 @@ the size (DSEC 480x640x15: 18 MB instead of 37 MB a sample) at a relative error 
 (|v| < 65504; standardised voxels are far smaller). Ground truth is stored exactly (float32 holds
 every 16-bit PNG code / 128 or / 256). A cache built with other ``bins`` / ``dt_us`` / ``dtype``
 is invalid: readers refuse it, the builder deletes it and starts again.
+
+Sources: ``sources["<train|test>/<seq>"]`` is the fingerprint of the data a sequence's samples were
+made from (``DSECFlow.source_fingerprint``: rectify maps, event indices, sample times, ground-truth
+files). It is recorded before the sequence's first sample is written; a reader whose data has another
+fingerprint refuses the cache (naming the sequence), and the builder deletes that sequence's samples
+and makes them again. So a cache is never used for another dataset, or after the data changed.
 """
 from __future__ import annotations
 
@@ -32,7 +38,7 @@ from ematch_jax.errors import DataError
 
 __all__ = ["VoxelCache", "build_cache", "CACHE_FORMAT"]
 
-CACHE_FORMAT = 1
+CACHE_FORMAT = 2  # 2: per-sequence source fingerprints
 _DTYPES = ("float32", "float16")
 
 
@@ -59,6 +65,41 @@ class VoxelCache:
     @staticmethod
     def _header(task, bins, dt_us, dtype) -> dict:
         return {"format": CACHE_FORMAT, "task": task, "bins": int(bins), "dt_us": int(dt_us), "dtype": str(dtype)}
+
+    @property
+    def header_path(self) -> Path:
+        return self.root / "cache.json"
+
+    def _write_header(self) -> None:
+        tmp = self.root / f".cache.json.tmp{os.getpid()}"
+        tmp.write_text(json.dumps(self.header, indent=2) + "\n")
+        os.replace(tmp, self.header_path)
+
+    def check_sources(self, dataset) -> None:
+        """Refuse the cache when a sequence of ``dataset`` it holds was cached from other data."""
+        sources = self.header.get("sources", {})
+        for seq in dataset.sequences:
+            key = f"{dataset.cache_split}/{seq}"
+            if key in sources and sources[key] != dataset.source_fingerprint(seq):
+                raise DataError(f"{self.header_path}: the cached samples of {key} were made from other data than "
+                                f"{dataset.root} (events, rectify map, timestamps or ground truth differ); rebuild "
+                                f"with ematch-jax cache-voxels --data {dataset.root} --out {self.base}")
+
+    def claim_sources(self, dataset) -> None:
+        """Record ``dataset``'s sequences as this cache's sources; samples of a sequence cached from other
+        data are deleted first (the builder's side of :meth:`check_sources`)."""
+        sources = self.header.setdefault("sources", {})
+        changed = False
+        for seq in dataset.sequences:
+            key = f"{dataset.cache_split}/{seq}"
+            fp = dataset.source_fingerprint(seq)
+            if sources.get(key) != fp:
+                if (self.root / key).is_dir():
+                    shutil.rmtree(self.root / key)
+                sources[key] = fp
+                changed = True
+        if changed:
+            self._write_header()
 
     @staticmethod
     def _read_header(path: Path) -> dict | None:
@@ -100,19 +141,19 @@ class VoxelCache:
         hpath = root / "cache.json"
         want = cls._header(task, bins, dt_us, dtype)
         try:
-            doc = cls._read_header(hpath)
+            doc = cls._read_header(hpath) or {}
         except DataError:
             doc = {}
-        if doc != want:
-            if root.exists():  # stale: other bins / dt / dtype, or no header
+        if {k: doc.get(k) for k in want} != want:
+            if root.exists():  # stale: other format / bins / dt / dtype, or no header
                 for sub in ("train", "test"):
                     if (root / sub).is_dir():
                         shutil.rmtree(root / sub)
             root.mkdir(parents=True, exist_ok=True)
-            tmp = root / f".cache.json.tmp{os.getpid()}"
-            tmp.write_text(json.dumps(want, indent=2) + "\n")
-            os.replace(tmp, hpath)
-        return cls(cache_dir, task, want)
+            cache = cls(cache_dir, task, dict(want, sources={}))
+            cache._write_header()
+            return cache
+        return cls(cache_dir, task, doc)
 
     # -- samples ---------------------------------------------------------------------------------
     def path(self, split: str, seq: str, row: int) -> Path:
@@ -168,6 +209,7 @@ def build_cache(dataset, out, *, dtype: str = "float32", progress: bool = True, 
     Resumable: samples already cached are skipped. Returns counts ``{"written", "skipped", "total"}``.
     """
     cache = VoxelCache.create(out, dataset.task, bins=dataset.bins, dt_us=dataset.dt_us, dtype=dtype)
+    cache.claim_sources(dataset)
     split = dataset.cache_split
     todo = [i for i in range(len(dataset))
             if not cache.has(split, dataset.sequence_of(i), int(dataset.metadata(i)["index"]))]

@@ -35,6 +35,7 @@ overrides the split's choice (any subset of the split's folder).
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import threading
 from pathlib import Path
@@ -189,7 +190,7 @@ def _sorted_pngs(folder: Path) -> list[Path]:
 # ------------------------------------------------------------------------------------- datasets
 class _DSECBase:
     task: str = ""
-    _cameras: tuple[str, str] = ("left", "left")
+    cameras: tuple[str, ...] = ("left",)  # the event cameras a sample reads
 
     def __init__(self, root, split: str, sequences=None, bins: int = 15, dt_us: int = 100_000, cache_dir=None):
         _check(self.task, split)
@@ -227,6 +228,7 @@ class _DSECBase:
             from ematch_jax.data.cache import VoxelCache
 
             self.cache = VoxelCache.open(cache_dir, self.task, bins=self.bins, dt_us=self.dt_us)
+            self.cache.check_sources(self)
 
     # -- per-sequence metadata -------------------------------------------------------------------
     @property
@@ -283,6 +285,22 @@ class _DSECBase:
                 s = EventSlicer(d / "events.h5", rectify_map=read_rectify_map(d / "rectify_map.h5"))
                 self._slicers[key] = s
             return s
+
+    def source_fingerprint(self, seq: str) -> str:
+        """A hash of what the samples of ``seq`` are made from, for caches built from them: each camera's
+        rectify map and event index (file size, count, ``t_offset``, first/last time, ``ms_to_idx``), the
+        sample times, and the ground-truth files' names and sizes. Unchanged by moving or copying the data."""
+        h = hashlib.sha256(f"{self.task} {self.cache_split} {seq}".encode())
+        for cam in self.cameras:
+            s = self.slicer(seq, cam)
+            h.update(f"{cam} {s.path.stat().st_size} {s.num_events} {s.t_offset} {s.t_first_us} {s.t_last_us} "
+                     f"{s.rectify_map.shape}".encode())
+            h.update(np.ascontiguousarray(s.rectify_map).tobytes())
+            h.update(np.ascontiguousarray(s.ms_to_idx).tobytes())
+        h.update(np.ascontiguousarray(self._rows[seq], np.int64).tobytes())
+        for p in self._gt[seq] or []:
+            h.update(f"{p.name} {p.stat().st_size if p.is_file() else -1}".encode())
+        return h.hexdigest()[:32]
 
     def frame_size(self, seq: str | None = None) -> tuple[int, int]:
         """``(H, W)`` of a sequence's rectified frame (its rectify map's size)."""
@@ -388,6 +406,7 @@ class DSECDisparity(_DSECBase):
     """Disparity samples (left/right voxels) of a DSEC-format folder (see the module docstring)."""
 
     task = "disparity"
+    cameras = ("left", "right")
 
     def _load_sequence(self, seq: str):
         if self.split == "test":
