@@ -267,14 +267,22 @@ def test_submit_cli_on_synthetic_test_split(tmp_path, monkeypatch, capsys):
 
     class FakePredictor:
         cfg = type("Cfg", (), {"bins": 15, "tasks": ("flow", "disparity")})()
+        model = type("Model", (), {"ops": type("Ops", (), {"name": "xla"})()})()
+
+        def __init__(self, checkpoint):
+            self.value = {"unused": 1.0, "other": 2.0}[checkpoint]  # two "checkpoints" predicting constants
+
+        def fingerprint(self):
+            return f"params-of-{self.value}"
 
         def __call__(self, v0, v1, *, task):
             seen.append((task, v0.shape))
             b, h, w, _ = v0.shape
-            return {"flow": np.full((b, h, w, 2), 1.5, np.float32)} if task == "flow" else \
-                {"disparity": np.full((b, h, w), 4.25, np.float32)}
+            return {"flow": np.full((b, h, w, 2), 1.5 * self.value, np.float32)} if task == "flow" else \
+                {"disparity": np.full((b, h, w), 4.25 * self.value, np.float32)}
 
-    monkeypatch.setattr(inference.Predictor, "from_checkpoint", classmethod(lambda cls, p, x64=False, ops=None: FakePredictor()))
+    monkeypatch.setattr(inference.Predictor, "from_checkpoint",
+                        classmethod(lambda cls, p, x64=False, ops=None: FakePredictor(p)))
     z = tmp_path / "out" / "flow.zip"
     assert main(["submit", "--checkpoint", "unused", "--data", str(root), "--task", "flow", "--out", str(z),
                  "--quiet"]) == 0
@@ -297,3 +305,27 @@ def test_submit_cli_on_synthetic_test_split(tmp_path, monkeypatch, capsys):
     assert "0 PNGs written" in capsys.readouterr().out
     d, _ = read_disparity_png(next(folder.rglob("*.png")))
     assert np.all(d == 4.25)
+
+    # another checkpoint into the same folder: refused, nothing of the first run touched; --overwrite remakes
+    assert main(["submit", "--checkpoint", "other", "--data", str(root), "--task", "disparity", "--out",
+                 str(folder), "--quiet"]) == 1
+    err = capsys.readouterr().err
+    assert "holds PNGs made with another checkpoint_parameters" in err and "--overwrite" in err
+    assert len(seen) == n and all(np.all(read_disparity_png(p)[0] == 4.25) for p in folder.rglob("*.png"))
+    assert main(["submit", "--checkpoint", "other", "--data", str(root), "--task", "disparity", "--out",
+                 str(folder), "--quiet", "--overwrite"]) == 0
+    assert all(np.all(read_disparity_png(p)[0] == 8.5) for p in folder.rglob("*.png"))
+    # PNGs of unknown origin (no manifest beside them) are not reused either
+    (tmp_path / "disp.manifest.json").unlink()
+    assert main(["submit", "--checkpoint", "other", "--data", str(root), "--task", "disparity", "--out",
+                 str(folder), "--quiet"]) == 1
+    assert "holds PNGs of unknown origin" in capsys.readouterr().err
+    # the case: a zip with --keep-parts, then another checkpoint: refused, the zip is the first one's
+    z = tmp_path / "kept" / "flow.zip"
+    assert main(["submit", "--checkpoint", "unused", "--data", str(root), "--task", "flow", "--out", str(z),
+                 "--quiet", "--keep-parts"]) == 0
+    first = z.read_bytes()
+    assert main(["submit", "--checkpoint", "other", "--data", str(root), "--task", "flow", "--out", str(z),
+                 "--quiet", "--keep-parts"]) == 1
+    assert "flow.parts: holds PNGs made with another checkpoint_parameters" in capsys.readouterr().err
+    assert z.read_bytes() == first

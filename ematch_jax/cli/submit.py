@@ -5,7 +5,9 @@ test sequence with ``'%06d.png' % file_index`` for exactly the rows of its CSV (
 rectified left frame; see :mod:`ematch_jax.eval.submission`). ``--out`` ending in ``.zip`` writes a zip with
 the sequence folders at its root; its PNGs are staged in ``<name>.parts/`` beside it, so an interrupted
 run resumes where it stopped (rerun the same command). Every PNG is written under a temporary name and
-renamed; the zip too. The result is checked with ``check-submission``'s rules before it is reported.
+renamed; the zip too. PNGs already there are reused only when ``<folder>.manifest.json`` (beside the
+folder) says the same checkpoint parameters, data, task and settings made them; otherwise the run is
+refused (``--overwrite`` remakes them). The result is checked with ``check-submission``'s rules before it is reported.
 """
 from __future__ import annotations
 
@@ -32,7 +34,7 @@ def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from ematch_jax.eval.submission import (
-        check_submission, expected_files, expected_size, format_report, staging_folder,
+        check_submission, expected_files, expected_size, format_report, manifest_path, staging_folder,
         write_submission, zip_submission,
     )
 
@@ -51,9 +53,13 @@ def run(args: argparse.Namespace) -> int:
     dataset = dataset_cls(args.data, "test", sequences=sorted(expected), bins=bins, cache_dir=args.cache_dir)
 
     folder = staging_folder(out) if as_zip else out
+    manifest = {  # what makes the PNGs: existing ones are reused only when all of it matches
+        "checkpoint_parameters": predictor.fingerprint(), "task": args.task, "bins": bins, "x64": bool(args.x64),
+        "ops": predictor.model.ops.name, "size": list(size),
+        "data": {seq: dataset.source_fingerprint(seq) for seq in dataset.sequences}}
     summary = write_submission(
         lambda v0, v1: predictor(v0, v1, task=args.task), dataset, args.task, folder,
-        overwrite=args.overwrite, progress=not args.quiet, size=size)
+        overwrite=args.overwrite, progress=not args.quiet, size=size, manifest=manifest)
     print(f"{summary['written']} PNGs written, {summary['skipped']} already there, in {folder}")
 
     report = check_submission(folder, args.data, args.task, size=size, progress=False)
@@ -64,6 +70,7 @@ def run(args: argparse.Namespace) -> int:
         zip_submission(folder, out, sequences=sorted(expected))
         if not args.keep_parts:
             shutil.rmtree(folder)
+            manifest_path(folder).unlink(missing_ok=True)
         print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB)")
     print(format_report(check_submission(out, args.data, args.task, size=size)) if as_zip else format_report(report))
     return 0

@@ -78,6 +78,15 @@ class Predictor:
     def dtype(self):
         return np.float64 if self.x64 else np.float32
 
+    def fingerprint(self) -> str:
+        """A hash of the parameters this predictor runs (``ematch_jax.io.files.tree_fingerprint``), for the
+        manifests of outputs that a later run may reuse."""
+        if getattr(self, "_fingerprint", None) is None:
+            from ematch_jax.io.files import tree_fingerprint
+
+            self._fingerprint = tree_fingerprint(self._params)
+        return self._fingerprint
+
     @property
     def tasks(self) -> tuple:
         return tuple(self.cfg.tasks)

@@ -438,19 +438,57 @@ def _item_key(dataset, i: int) -> tuple[str, int] | None:
     return None
 
 
+def manifest_path(folder: str | os.PathLike) -> Path:
+    """``<folder>.manifest.json``, beside the submission folder (inside it, it would break the benchmark's
+    "nothing but sequence folders" rule): what made the PNGs in it."""
+    folder = Path(folder)
+    return folder.with_name(folder.name + ".manifest.json")
+
+
+def claim_folder(out: Path, manifest: Mapping, *, overwrite: bool) -> None:
+    """Record ``manifest`` for the PNGs of ``out`` before any is written; refuse (unless ``overwrite``) a folder
+    whose PNGs were made by something else (another checkpoint, data or setting) or by an unknown run."""
+    import json
+
+    from ematch_jax.io.files import jsonable, write_json_atomic
+
+    mpath = manifest_path(out)
+    want = jsonable(dict(manifest))
+    try:
+        old = json.loads(mpath.read_text()) if mpath.is_file() else None
+    except (OSError, ValueError) as e:
+        raise UserFacingError(f"{mpath}: unreadable manifest ({e}); pass --overwrite to remake {out}") from None
+    if old != want and not overwrite and any(out.glob("*/*.png")):
+        if old is None:
+            raise UserFacingError(f"{out}: holds PNGs of unknown origin (no {mpath.name} beside it); pass --overwrite "
+                                  f"to replace them, or choose another --out")
+        diff = sorted(k for k in set(old) | set(want) if old.get(k) != want.get(k))
+        raise UserFacingError(f"{out}: holds PNGs made with another {', '.join(diff)} (see {mpath}); pass --overwrite "
+                              f"to replace them, or choose another --out")
+    if old != want:
+        for stale in out.glob("*/*.png"):  # --overwrite: another run's PNGs must not survive an interruption
+            stale.unlink()
+        write_json_atomic(mpath, want, sort_keys=True)
+
+
 def write_submission(predict_fn: Callable[[np.ndarray, np.ndarray], object], dataset, task: str,
                      out: str | os.PathLike, *, overwrite: bool = False, progress: bool = True,
-                     size: tuple[int, int] | None = None) -> dict:
+                     size: tuple[int, int] | None = None, manifest: Mapping | None = None) -> dict:
     """Run ``predict_fn`` over a test split and write the submission tree into folder ``out``.
 
     ``predict_fn(v0 (1, H, W, bins), v1 (1, H, W, bins)) -> (1, H, W, 2)`` flow or ``(1, H, W)``
     disparity (or a dict holding it under ``task``); ``dataset``: indexable, items with ``v0``,
     ``v1``, ``sequence``, ``file_index`` (``DSECFlow/DSECDisparity(root, 'test')``). Files that already
     exist are kept (resume) unless ``overwrite``; each file appears only once complete. If ``size``
-    is given, predictions of another size are refused. Returns ``{'written', 'skipped', 'folder'}``.
+    is given, predictions of another size are refused. ``manifest`` (JSON-able: what makes the PNGs,
+    e.g. the checkpoint's parameter hash, the data, the settings) is kept in :func:`manifest_path`, and
+    existing PNGs are reused only when it matches (:func:`claim_folder`).
+    Returns ``{'written', 'skipped', 'folder'}``.
     """
     _check_task(task)
     out = Path(out)
+    if manifest is not None:
+        claim_folder(out, manifest, overwrite=overwrite)
     out.mkdir(parents=True, exist_ok=True)
     for stale in out.glob("*/*.png.tmp"):  # left by an interrupted run; never under a final name
         stale.unlink()
@@ -529,6 +567,6 @@ def staging_folder(zip_path: str | os.PathLike) -> Path:
 
 __all__ = [
     "CSV_DIRS", "DSEC_SIZE", "CheckReport", "Problem", "check_submission", "expected_files",
-    "expected_size", "format_report", "png_name", "read_file_indices", "staging_folder",
+    "expected_size", "format_report", "manifest_path", "png_name", "read_file_indices", "staging_folder",
     "write_prediction", "write_submission", "zip_submission",
 ]

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["jsonable", "temporary_beside", "write_json_atomic"]
+__all__ = ["jsonable", "temporary_beside", "tree_fingerprint", "write_json_atomic"]
 
 
 def jsonable(x, *, finite: bool = False):
@@ -47,3 +47,18 @@ def write_json_atomic(path, doc, *, sort_keys: bool = False, indent: int = 2, fi
         if tmp.exists():
             tmp.unlink()
     return path
+
+
+def tree_fingerprint(tree) -> str:
+    """A hash of a pytree of arrays (every leaf's path, dtype, shape and bytes): which parameters made an output."""
+    import hashlib
+
+    import jax
+
+    h = hashlib.sha256()
+    leaves = jax.tree_util.tree_flatten_with_path(tree)[0]
+    for path, leaf in sorted(leaves, key=lambda kv: jax.tree_util.keystr(kv[0])):
+        a = np.ascontiguousarray(np.asarray(leaf))
+        h.update(f"{jax.tree_util.keystr(path)} {a.dtype.str} {a.shape}".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()[:32]
