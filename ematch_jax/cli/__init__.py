@@ -47,11 +47,25 @@ def main(argv: list[str] | None = None) -> int:
     module.add_arguments(parser)
     args = parser.parse_args(argv[1:])
     try:
+        for attr in OUTPUT_ARGUMENTS:  # before any computing: a run must not end on an unwritable output
+            if getattr(args, attr, None):
+                check_writable(getattr(args, attr), "workdir" if attr == "workdir" else "output")
         return int(module.run(args) or 0)
     except UserFacingError as e:  # clear message, no traceback
         print(f"ematch-jax {name}: error: {e}", file=sys.stderr)
         return 1
+    except Exception as e:  # a full disk, a read-only folder: one line naming the path
+        line = os_error_line(e)
+        if line is None:
+            raise
+        print(f"ematch-jax {name}: error: {line}", file=sys.stderr)
+        return 1
+
+
+#: the arguments that name what a command writes (each command's ``--out``, ``synth``'s folder, ``--workdir``)
+OUTPUT_ARGUMENTS = ("out", "out_dir", "workdir")
 
 
 from ematch_jax.errors import UserFacingError  # noqa: E402
+from ematch_jax.io.files import check_writable, os_error_line  # noqa: E402
 from ematch_jax.kernels.host_memory import keep_freed_memory  # noqa: E402

@@ -1,13 +1,19 @@
 """Writing files so that a reader never sees half of one: JSON of NumPy/JAX values, written atomically."""
 from __future__ import annotations
 
+import errno
 import json
 import os
+import shutil
 from pathlib import Path
 
 import numpy as np
 
-__all__ = ["jsonable", "temporary_beside", "tree_fingerprint", "write_json_atomic"]
+__all__ = ["check_writable", "jsonable", "os_error_line", "temporary_beside", "tree_fingerprint", "write_json_atomic"]
+
+#: errors of writing that a user fixes outside the program (a full disk, a read-only or foreign folder)
+WRITE_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPERM}
+_MIN_FREE_BYTES = 1 << 20
 
 
 def jsonable(x, *, finite: bool = False):
@@ -62,3 +68,46 @@ def tree_fingerprint(tree) -> str:
         h.update(f"{jax.tree_util.keystr(path)} {a.dtype.str} {a.shape}".encode())
         h.update(a.tobytes())
     return h.hexdigest()[:32]
+
+
+def check_writable(path, what: str = "output") -> None:
+    """Raise a one-line ``UserFacingError`` unless ``path`` (a file or folder, existing or not) can be written:
+    its nearest existing ancestor must be a folder, writable, on a file system with free space. Run before
+    computing, so a long run does not end on its output."""
+    from ematch_jax.errors import UserFacingError
+
+    path = Path(path).absolute()
+    target = path
+    if path.exists() and not path.is_dir():
+        target = path.parent  # an existing file is replaced through a temporary file beside it
+    while not target.exists():
+        target = target.parent
+    if not target.is_dir():
+        raise UserFacingError(f"{path}: cannot write the {what}: {target} is a file, not a folder")
+    if not os.access(target, os.W_OK | os.X_OK):
+        ro = ""
+        try:
+            ro = " (read-only file system)" if os.statvfs(target).f_flag & os.ST_RDONLY else ""
+        except OSError:
+            pass
+        raise UserFacingError(f"{path}: cannot write the {what}: {target} is not writable{ro}")
+    try:
+        free = shutil.disk_usage(target).free
+    except OSError:
+        return
+    if free < _MIN_FREE_BYTES:
+        raise UserFacingError(f"{path}: cannot write the {what}: no space left on the device of {target} "
+                              f"({free} bytes free)")
+
+
+def os_error_line(e: BaseException) -> str | None:
+    """``"<path>: <reason>"`` for a full disk, read-only file system or denied permission anywhere in ``e``'s
+    chain of causes (libraries often wrap the ``OSError``), else None."""
+    seen = set()
+    while e is not None and id(e) not in seen:
+        seen.add(id(e))
+        if isinstance(e, OSError) and e.errno in WRITE_ERRNOS:
+            where = e.filename or "output"
+            return f"{where}: {(e.strerror or os.strerror(e.errno)).lower()}"
+        e = e.__cause__ or e.__context__
+    return None
