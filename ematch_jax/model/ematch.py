@@ -95,16 +95,27 @@ class EMatch(nnx.Module):
             return self._forward(v0, v1, task, train)
 
     def _forward(self, v0, v1, task, train):
+        b = v0.shape[0]
+        feats = self.encode(jnp.concatenate([v0, v1], axis=0))  # one TRN pass over both inputs
+        return self.decode([f[:b] for f in feats], [f[b:] for f in feats], task=task, train=train)
+
+    def encode(self, v) -> list:
+        """TRN features of voxel grids ``v (B, H, W, bins)``: ``[(B, H/8, W/8, C), (B, H/4, W/4, C)]``
+        (coarse first). Each input's features depend on it alone, so a stream of windows encodes each once
+        (window k is the target of pair k-1 and the reference of pair k) and pairs them with :meth:`decode`."""
+        cfg = self.cfg
+        with _scope("trn"):
+            return trn_encode(self.backbone, self.fpn, v.astype(_DTYPES[cfg.dtype]),
+                              groups=cfg.groups if cfg.use_trn else 1, remat=cfg.remat, unroll=cfg.scan_unroll)
+
+    def decode(self, feats0: list, feats1: list, *, task: str = "flow", train: bool = False):
+        """Everything after the TRN (SCA, matching, refinement, upsampling) for :meth:`encode`'s features of
+        the reference ``feats0`` and the target ``feats1``; returns what :meth:`__call__` returns."""
         cfg = self.cfg
         dt = _DTYPES[cfg.dtype]
         acc = jnp.float64 if dt == jnp.float64 else jnp.float32
-
         is_disp = task == "disparity"
-        b = v0.shape[0]
-        x = jnp.concatenate([v0, v1], axis=0).astype(dt)
-        with _scope("trn"):
-            feats = trn_encode(self.backbone, self.fpn, x, groups=cfg.groups if cfg.use_trn else 1,
-                               remat=cfg.remat, unroll=cfg.scan_unroll)
+        b = feats0[0].shape[0]
 
         def as_vector(d):
             """Displacement (B, H, W, 2) of a flow or of a (positive, leftward) disparity."""
@@ -117,7 +128,7 @@ class EMatch(nnx.Module):
             last_scale = scale == n_scales - 1
             factor = cfg.scale_factor(scale)
             splits = cfg.attn_splits[scale]
-            f0, f1 = feats[scale][:b], feats[scale][b:]
+            f0, f1 = feats0[scale], feats1[scale]
             base = None
             if flow is not None:
                 with _scope("warp"):
