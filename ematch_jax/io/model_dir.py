@@ -14,11 +14,17 @@ directory is never overwritten.
 """
 from __future__ import annotations
 
+import asyncio
+import contextlib
 import datetime as _dt
 import json
 import os
+import re
 import shutil
+import sys
+import threading
 import uuid
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -29,7 +35,7 @@ from ematch_jax.io.files import jsonable
 
 __all__ = [
     "save_model", "load_model", "load_params", "read_config", "is_model_directory",
-    "flatten_params",
+    "flatten_params", "clean_partial_saves", "settled_async_loops",
 ]
 
 FORMAT = "ematch-jax-model"
@@ -74,6 +80,116 @@ def is_model_directory(directory) -> bool:
     return (d / CONFIG_FILE).is_file() and (d / PARAMS_DIR).is_dir()
 
 
+# ------------------------------------------------------------------------ Orbax's per-call event loops
+_BaseLoop = getattr(asyncio, "ProactorEventLoop", asyncio.SelectorEventLoop) if sys.platform == "win32" \
+    else asyncio.SelectorEventLoop
+
+
+class _SettlingLoop(_BaseLoop):
+    """An event loop whose ``close()`` first lets its unfinished tasks run to completion.
+
+    Orbax runs each restore in a fresh loop (``run_until_complete`` then ``close``). When one array of a
+    damaged tree fails, the gather raises at once while TensorStore's threads are still reading the
+    others; each of those reads, finishing later, schedules its result on the now closed loop
+    (``RuntimeError: Event loop is closed`` through ``sys.unraisablehook``, dozens of tracebacks after
+    the one-line error) or leaves a 'Task exception was never retrieved'. Waiting here (at most
+    ``drain_s``) lets them land while the loop still runs; a completion that still comes after the
+    close has nobody to deliver to and is dropped.
+    """
+
+    drain_s = 60.0
+
+    def close(self):
+        if not self.is_closed() and not self.is_running():
+            try:
+                pending = [t for t in asyncio.all_tasks(self) if not t.done()]
+                if pending:
+                    self.run_until_complete(asyncio.wait(pending, timeout=self.drain_s))
+                    for t in pending:  # their errors are the first error's echo: retrieved, not logged
+                        if t.done() and not t.cancelled():
+                            t.exception()
+            except Exception:  # noqa: BLE001 - closing must not raise over the restore's own error
+                pass
+        super().close()
+
+    def call_soon_threadsafe(self, callback, *args, context=None):
+        try:
+            return super().call_soon_threadsafe(callback, *args, context=context)
+        except RuntimeError:
+            if self.is_closed():
+                return None
+            raise
+
+
+class _SettlingPolicy(asyncio.DefaultEventLoopPolicy):
+    def new_event_loop(self):
+        return _SettlingLoop()
+
+
+_policy_lock = threading.Lock()
+_policy_users: list = []  # [the policy to put back] while any thread is inside settled_async_loops
+
+
+def _set_policy(policy) -> None:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)  # policies are deprecated from Python 3.14
+        asyncio.set_event_loop_policy(policy)
+
+
+@contextlib.contextmanager
+def settled_async_loops():
+    """Within it, new asyncio event loops (those Orbax makes for each save or restore) wait for their
+    pending tasks before they close (:class:`_SettlingLoop`), so a failed restore of a damaged
+    checkpoint ends with its error alone, not followed by 'Event loop is closed' tracebacks."""
+    with _policy_lock:
+        if not _policy_users:
+            _policy_users.append(asyncio.get_event_loop_policy())
+            _set_policy(_SettlingPolicy())
+        else:
+            _policy_users.append(None)
+    try:
+        yield
+    finally:
+        with _policy_lock:
+            old = _policy_users.pop()
+            if not _policy_users:
+                _set_policy(old)
+
+
+# -------------------------------------------------------------------- leftovers of interrupted saves
+_PARTIAL = re.compile(r"^\.(?P<name>.+)\.(?P<kind>tmp|old)-[0-9a-f]{8}$")
+
+
+def clean_partial_saves(parent) -> list[Path]:
+    """Remove what interrupted :func:`save_model` calls left in the folder ``parent`` (e.g. a run's
+    ``export/``): the hidden ``.<name>.tmp-XXXXXXXX`` folders of a directory being written and the
+    ``.<name>.old-XXXXXXXX`` ones of a replaced one. When ``<name>`` itself is missing (killed between
+    the two renames of the swap), its ``.old`` model directory is renamed back instead of deleted.
+    Only safe while nothing saves into ``parent`` (a training holds the workdir's lock). Returns the
+    paths removed or restored."""
+    parent = Path(parent)
+    if not parent.is_dir():
+        return []
+    done: list[Path] = []
+    entries = sorted(parent.iterdir())
+    for p in entries:  # first put back any model directory a swap left under its .old name
+        m = _PARTIAL.match(p.name)
+        if m and m["kind"] == "old" and p.is_dir() and is_model_directory(p):
+            target = parent / m["name"]
+            if not target.exists():
+                os.replace(p, target)
+                done.append(p)
+    for p in entries:
+        if p in done or not _PARTIAL.match(p.name) or not p.exists():
+            continue
+        if p.is_dir() and not p.is_symlink():
+            shutil.rmtree(p, ignore_errors=True)
+        else:
+            p.unlink(missing_ok=True)
+        done.append(p)
+    return done
+
+
 # ---------------------------------------------------------------------------------------------- save
 
 
@@ -109,7 +225,7 @@ def save_model(directory, cfg, params, metadata: dict | None = None, *, overwrit
     tmp = directory.parent / f".{directory.name}.tmp-{uuid.uuid4().hex[:8]}"
     try:
         tmp.mkdir()
-        with ocp.StandardCheckpointer() as ckptr:
+        with settled_async_loops(), ocp.StandardCheckpointer() as ckptr:
             ckptr.save(tmp / PARAMS_DIR, pure)
             ckptr.wait_until_finished()
         doc = {
@@ -198,7 +314,7 @@ def load_params(directory) -> dict:
     if not pdir.is_dir():
         raise CheckpointError(f"{d}: model directory without its {PARAMS_DIR}/ folder")
     try:
-        with ocp.StandardCheckpointer() as ckptr:
+        with settled_async_loops(), ocp.StandardCheckpointer() as ckptr:
             tree = ckptr.restore(pdir)
     except Exception as e:  # Orbax raises many kinds on damaged trees
         raise CheckpointError(f"{pdir}: cannot restore parameters ({type(e).__name__}: {str(e)[:300]})") from None

@@ -6,7 +6,9 @@ restored and the data continue at the same step (``Loader.batch(step)`` is a det
 of ``(seed, step)``), so a run killed at any moment and resumed reaches the same parameters at step
 ``S`` as an uninterrupted one (bitwise on the same machine and device count). A changed setting that
 would alter the computation (model, optimiser, data, batch, ...; see ``recipes.RESUME_SAFE_FIELDS``
-for those that may change) is refused with a clear error.
+for those that may change) is refused with a clear error. While a training runs, it holds the workdir's
+lock (``.lock``, :class:`~ematch_jax.train.checkpointing.WorkdirLock`): a second one started there fails
+at once with ``'<workdir>: workdir in use by PID N'`` and writes nothing.
 
 Modes: ``flow``, ``disparity``, ``unified`` (each step = one flow update then one disparity update,
 one shared optimiser, the learning-rate schedule advancing once per step as in the release).
@@ -238,8 +240,74 @@ def _batch_arrays(batch: dict, task: str) -> dict:
 
 
 # ------------------------------------------------------------------------------------ validation
+def _spread(n: int, k: int) -> list[int]:
+    """``k`` of ``range(n)`` evenly spaced, each the middle of its ``n / k`` share (all when ``k >= n``)."""
+    if k >= n:
+        return list(range(n))
+    return [int((j + 0.5) * n / k) for j in range(k)]
+
+
+def validation_indices(dataset, max_samples: int | None) -> list[int]:
+    """The indices of ``dataset`` an in-training validation of at most ``max_samples`` samples scores.
+
+    Deterministic and spread over the set rather than its first ``max_samples`` samples (on DSEC, the
+    start of the first validation sequence): when the dataset tells each sample's sequence
+    (``dataset.sequence_of(i)``, as ``DSECFlow``/``DSECDisparity`` do), every sequence gets an equal
+    share (a short sequence gives all it has, the others share the rest; with fewer samples than
+    sequences, one each from sequences spread over the set), taken evenly spaced within the sequence;
+    otherwise the samples are evenly spaced over the whole set. ``None`` or ``max_samples >= len``:
+    every index. Returned in ascending order.
+    """
+    n = len(dataset)
+    if max_samples is None or max_samples >= n:
+        return list(range(n))
+    of = getattr(dataset, "sequence_of", None)
+    groups: dict[Any, list[int]] = {}
+    if callable(of):
+        for i in range(n):
+            groups.setdefault(of(i), []).append(i)
+    else:
+        groups[None] = list(range(n))
+    members = list(groups.values())  # in order of first appearance
+    quota = [0] * len(members)
+    left = max_samples
+    open_ = [g for g in range(len(members)) if members[g]]
+    while left > 0 and open_:
+        share = left // len(open_)
+        if share == 0:  # fewer left than sequences with room: one each from sequences spread over them
+            for j in _spread(len(open_), left):
+                quota[open_[j]] += 1
+            break
+        for g in open_:
+            take = min(share, len(members[g]) - quota[g])
+            quota[g] += take
+            left -= take
+        open_ = [g for g in open_ if quota[g] < len(members[g])]
+    return sorted(members[g][j] for g in range(len(members)) for j in _spread(len(members[g]), quota[g]))
+
+
+class _Subset:
+    """``dataset`` restricted to ``indices`` (``len``, indexing, ``ground_truth``; other attributes pass through)."""
+
+    def __init__(self, dataset, indices):
+        self._dataset, self._indices = dataset, list(indices)
+
+    def __len__(self):
+        return len(self._indices)
+
+    def __getitem__(self, i):
+        return self._dataset[self._indices[i]]
+
+    def __getattr__(self, name):
+        attr = getattr(self._dataset, name)
+        if name in ("ground_truth", "sequence_of") and callable(attr):
+            return lambda i: attr(self._indices[i])
+        return attr
+
+
 def make_validator(graphdef, model_cfg, apply_fn=None):
-    """``validate(params, dataset, task, max_samples) -> summary`` (full-resolution eval, padded to the stride)."""
+    """``validate(params, dataset, task, max_samples) -> summary`` (full-resolution eval, padded to the
+    stride) on :func:`validation_indices` of ``dataset``; ``summary["samples"]`` counts what it scored."""
     import jax
 
     if apply_fn is None:
@@ -257,7 +325,8 @@ def make_validator(graphdef, model_cfg, apply_fn=None):
             b, _ = pad_to_multiple(np.asarray(v1, np.float32), stride)
             return np.asarray(fns[task](params, a, b))[:, :h, :w]
 
-        return evaluate(predict, dataset, task, max_samples=max_samples, progress=False)
+        subset = _Subset(dataset, validation_indices(dataset, max_samples))
+        return evaluate(predict, subset, task, progress=False)
 
     return validate
 
@@ -298,19 +367,51 @@ def train(
     maybe_initialize_distributed(cfg.multihost)
     setup_compile_cache(cfg.compile_cache)
 
-    import jax
+    from contextlib import ExitStack, nullcontext
 
-    from ematch_jax.kernels import resolve_ops
     from ematch_jax.train import sharding as sh
-    from ematch_jax.train.checkpointing import TrainCheckpoints, export_model
-    from ematch_jax.train.logging import MetricsLog
-    from ematch_jax.train.optim import make_optimizer, onecycle_schedule
-    from ematch_jax.train.state import TrainState
-    from ematch_jax.train.step import jit_train_step, make_train_step, task_heads
+    from ematch_jax.train.checkpointing import WorkdirLock
 
     main = sh.is_main_process()
     workdir = Path(cfg.workdir).absolute()
     workdir.mkdir(parents=True, exist_ok=True)
+    # one training per workdir: locked before anything is written there, released on every way out
+    with (WorkdirLock(workdir) if main else nullcontext()), ExitStack() as cleanup:
+        return _train_locked(cfg, loss_choice, workdir, main, cleanup, data_fn=data_fn, apply_fn=apply_fn,
+                             init_fn=init_fn, stop_after=stop_after, ops=ops)
+
+
+def _closer(obj):
+    """An ``ExitStack.push`` callback closing ``obj``; its own error only surfaces when nothing else failed."""
+    def exit_(exc_type, exc, tb):
+        try:
+            obj.close()
+        except Exception:
+            if exc_type is None:
+                raise
+        return False
+
+    return exit_
+
+
+def _train_locked(cfg: TrainConfig, loss_choice: dict, workdir: Path, main: bool, cleanup, *, data_fn, apply_fn,
+                  init_fn, stop_after, ops) -> dict:
+    """The body of :func:`train` with the workdir locked; what it opens (checkpoint managers, logs) is
+    also closed through ``cleanup`` (an ``ExitStack``), so an error on the way out leaves nothing open."""
+    import jax
+
+    from ematch_jax.kernels import resolve_ops
+    from ematch_jax.train import sharding as sh
+    from ematch_jax.train.checkpointing import TrainCheckpoints, clean_exports, export_model
+    from ematch_jax.train.logging import MetricsLog, show_stage
+    from ematch_jax.train.optim import make_optimizer, onecycle_schedule
+    from ematch_jax.train.state import TrainState
+    from ematch_jax.train.step import jit_train_step, make_train_step, task_heads
+
+    if main:
+        left = clean_exports(workdir)  # what a run killed during an export left behind
+        if left:
+            _say(main, f"removed {len(left)} leftover(s) of an interrupted export: {', '.join(p.name for p in left)}")
     try:
         model_cfg = cfg.model_config()
     except (TypeError, ValueError) as e:
@@ -346,7 +447,9 @@ def train(
     mesh = sh.make_mesh(cfg.num_devices)
     local_bs = sh.local_batch_size(cfg.batch_size, mesh)
     ckpts = TrainCheckpoints(workdir, keep_last=cfg.keep_last, async_save=cfg.ckpt_async)
+    cleanup.push(_closer(ckpts))
     log = MetricsLog(workdir, tensorboard=cfg.tensorboard, enabled=main)
+    cleanup.push(_closer(log))
 
     state = TrainState.create(params, tx, cfg.seed)
     step_fn = make_train_step(graphdef, tx, updates=cfg.tasks, losses=loss_choice, gamma=cfg.gamma,
@@ -354,7 +457,7 @@ def train(
     jitted, state_sh = jit_train_step(step_fn, mesh, state, rule=cfg.sharding)
     state = jax.device_put(state, state_sh)
 
-    restored = ckpts.restore_latest(state)
+    restored = ckpts.restore_latest(state, warn=lambda msg: _say(main, msg), move_damaged=main)
     init_report = None
     meta: dict = {}
     if restored is not None:
@@ -412,6 +515,8 @@ def train(
             for k, v in pooled.items():
                 rec[f"{task}/{k}"] = v
             rec[f"{task}/per_frame_{SCORE_NAME[task]}"] = summary["overall"]["per_frame"][SCORE_NAME[task]]
+            rec[f"{task}/samples"] = int(summary["samples"])  # what the score covers (validation_indices)
+            rec[f"{task}/sequences"] = len(summary.get("sequences") or {})
             s = pooled[SCORE_NAME[task]]
             score += float("inf") if s is None else float(s)
         rec["score"] = score
@@ -425,8 +530,11 @@ def train(
     # ---- loop
     from tqdm import tqdm
 
-    bar = tqdm(total=cfg.steps, initial=start, desc=f"train {cfg.mode}", unit="step", dynamic_ncols=True,
+    bar_desc = f"train {cfg.mode}"
+    bar = tqdm(total=cfg.steps, initial=start, desc=bar_desc, unit="step", dynamic_ncols=True,
                disable=not (cfg.progress and main), file=sys.stderr)
+    if start < cfg.steps:
+        show_stage(bar, bar_desc, "compiling")  # the first step compiles (minutes cold): say so, not 0/N
     iters = {t: loaders[t].iterate(start_step=start) for t in cfg.tasks}
     base_key = jax.random.PRNGKey(cfg.seed + 1)
     fold = jax.jit(jax.random.fold_in)
@@ -458,6 +566,7 @@ def train(
             if step == start:
                 jax.block_until_ready(metrics)
                 timing["first_step"] = time.perf_counter() - t_loop
+                show_stage(bar, bar_desc)
             window.append(metrics)
             step += 1
             samples_done += cfg.batch_size * len(cfg.tasks)
@@ -487,21 +596,26 @@ def train(
             improved = False
             if validator is not None and (step % cfg.val_every == 0 or step == cfg.steps):
                 t0 = time.perf_counter()
+                show_stage(bar, bar_desc, "validating")
                 last_val, improved, host_params = run_validation(step)
                 timing["validation"] += time.perf_counter() - t0
                 t0 = time.perf_counter()
+                show_stage(bar, bar_desc, "exporting")
                 if main:
                     exports["last"] = str(export_model(workdir, "last", model_cfg, host_params, _export_meta(cfg, step, last_val)))
                     if improved:
                         exports["best"] = str(export_model(workdir, "best", model_cfg, host_params, _export_meta(cfg, step, last_val)))
                 timing["export"] += time.perf_counter() - t0
+                show_stage(bar, bar_desc)
             if step % cfg.ckpt_every == 0 or step == cfg.steps or improved:
                 t0 = time.perf_counter()
                 meta = {"step": step, "best_score": best_score, "best_step": best_step, "mode": cfg.mode}
                 ckpts.save(step, state, meta, best=improved)
                 timing["checkpoint"] += time.perf_counter() - t0
-    finally:
+    except BaseException:
         bar.close()
+        raise
+    finally:
         for it in iters.values():
             close = getattr(it, "close", None)
             if close:
@@ -511,12 +625,16 @@ def train(
             if close:
                 close()
     t0 = time.perf_counter()
+    show_stage(bar, bar_desc, "saving checkpoints")  # waits for the background writes
     ckpts.close()
     timing["checkpoint"] += time.perf_counter() - t0
     elapsed = time.perf_counter() - t_loop
     if step >= cfg.steps and main:
+        show_stage(bar, bar_desc, "exporting")
         host_params = _host(state.params)
         exports["last"] = str(export_model(workdir, "last", model_cfg, host_params, _export_meta(cfg, step, last_val)))
+    show_stage(bar, bar_desc)
+    bar.close()
     log.close()
     best_dir = workdir / "export" / "best"
     summary = {
