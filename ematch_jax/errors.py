@@ -11,3 +11,8 @@ class DataError(UserFacingError, ValueError):
 
 class CheckpointError(UserFacingError, ValueError):
     """A checkpoint is missing tensors, has extra or mis-shaped ones, or cannot be read."""
+
+
+class SettingsError(UserFacingError, ValueError):
+    """A setting (``--set key=value``, a command-line option, a config field) has a bad type or value;
+    the message names the key, the value and what is allowed."""

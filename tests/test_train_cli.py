@@ -91,12 +91,14 @@ def test_cross_task_init_restores_shared_parts(tmp_path):
         restore_from_model_dir(other, tmp_path / "disp", ("flow",))
 
 
-def test_unified_loop_validates_checkpoints_and_exports(tmp_path):
-    """The loop itself (unified mode, validation, best/last, logs, resume no-op), on a fast stand-in network."""
+def test_unified_loop_validates_checkpoints_and_exports(tmp_path, monkeypatch):
+    """The loop itself (unified mode, validation, best/last, logs, resume no-op, the progress bar's
+    stages), on a fast stand-in network."""
     from flax import nnx
 
     from _train_standin import StandIn, forward
     from ematch_jax.data.synth import write_dataset
+    from ematch_jax.train import logging as train_logging
     from ematch_jax.train.logging import read_metrics
     from ematch_jax.train.trainer import train
 
@@ -106,8 +108,15 @@ def test_unified_loop_validates_checkpoints_and_exports(tmp_path):
     cfg = get_recipe("tiny", mode="unified", data=str(data), workdir=str(tmp_path / "w"), steps=4, batch_size=2,
                      crop=(32, 32), val_every=2, val_max_samples=2, ckpt_every=2, log_every=1, progress=False,
                      compile_cache="")  # no persistent-cache side effect on the test process
+    stages = []
+    monkeypatch.setattr(train_logging, "show_stage", lambda bar, base, stage=None: stages.append((base, stage)))
     s = train(cfg.replace(ckpt_async=False), apply_fn=forward, init_fn=init)  # synchronous saves
     assert s["steps"] == 4 and not s["resumed"]
+    assert {base for base, _ in stages} == {"train unified"} and stages[-1][1] is None  # the bar ends plain
+    assert [st for _, st in stages if st] == ["compiling", "validating", "exporting", "validating", "exporting",
+                                             "saving checkpoints", "exporting"]
+    assert stages[1] == ("train unified", None)  # 'compiling' ends with the first step
+    stages.clear()
     assert {"flow/loss", "disparity/loss", "lr", "samples_per_s"} <= set(s["final"])
     assert s["val"]["flow/EPE"] >= 0 and s["val"]["disparity/MAE"] >= 0 and s["best"]["step"] in (2, 4)
     assert (tmp_path / "w" / "export" / "last" / "config.json").exists()
@@ -118,3 +127,4 @@ def test_unified_loop_validates_checkpoints_and_exports(tmp_path):
     assert json.loads((tmp_path / "w" / "config.json").read_text())["model"]["tasks"] == ["flow", "disparity"]
     again = train(cfg, apply_fn=forward, init_fn=init)  # rerun (async saves): restores step 4, nothing left
     assert again["resumed"] and again["start_step"] == 4 and again["steps"] == 4
+    assert [st for _, st in stages if st] == ["saving checkpoints", "exporting"]  # nothing to compile

@@ -23,6 +23,18 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
+def package_version() -> str:
+    """The installed distribution's version (``importlib.metadata``), else ``ematch_jax.__version__``."""
+    try:
+        from importlib.metadata import PackageNotFoundError, version
+
+        return version("ematch-jax")
+    except (ImportError, PackageNotFoundError):
+        import ematch_jax
+
+        return getattr(ematch_jax, "__version__", "unknown")
+
+
 def _top_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="ematch-jax",
@@ -30,6 +42,8 @@ def _top_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog="commands:\n" + "\n".join(f"  {k:<18}{v[1]}" for k, v in COMMANDS.items()),
     )
+    p.add_argument("--version", action="version", version=f"%(prog)s {package_version()}",
+                   help="print the version and exit")
     p.add_argument("command", choices=sorted(COMMANDS), metavar="COMMAND", help="one of the commands below")
     return p
 

@@ -7,12 +7,15 @@ and evaluation read it with ``--cache-dir CACHE_DIR`` (``DSECFlow(..., cache_dir
 """
 from __future__ import annotations
 
+from ematch_jax.cli.options import add_no_progress_argument, task_help
+
 HELP = "precompute voxel grids of a DSEC-format set"
 
 
 def add_arguments(parser) -> None:
     parser.add_argument("--data", required=True, metavar="DIR", help="DSEC-format root (real or synthetic)")
-    parser.add_argument("--task", choices=("flow", "disparity", "both"), default="both", help="default both")
+    parser.add_argument("--task", choices=("flow", "disparity", "both"), default="both",
+                        help=task_help(("flow", "disparity", "both"), "whose samples to cache (default both)"))
     parser.add_argument("--split", choices=("train", "val", "test", "all"), default="train",
                         help="which samples (default train; 'all' = train, val and test)")
     parser.add_argument("--out", required=True, metavar="CACHE_DIR", help="cache folder (created)")
@@ -21,7 +24,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--dtype", choices=("float32", "float16"), default="float32",
                         help="storage type (float32 exact, float16 half the size; default float32)")
     parser.add_argument("--sequences", nargs="+", metavar="SEQ", help="only these sequences")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_no_progress_argument(parser)
 
 
 def run(args) -> int:

@@ -7,19 +7,22 @@ from __future__ import annotations
 
 import argparse
 
+from ematch_jax.cli.options import add_no_progress_argument, task_help
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("path", help="submission folder or .zip (sequence folders at its root)")
     parser.add_argument("--data", required=True,
                         help="DSEC root holding test_forward_optical_flow_timestamps/ or test_disparity_timestamps/")
-    parser.add_argument("--task", required=True, choices=["flow", "disparity"])
+    parser.add_argument("--task", required=True, choices=["flow", "disparity"],
+                        help=task_help(("flow", "disparity"), "which benchmark's submission"))
     parser.add_argument("--height", type=int, default=None,
                         help="expected PNG height (default: from the data's rectify_map.h5, else 480)")
     parser.add_argument("--width", type=int, default=None,
                         help="expected PNG width (default: from the data's rectify_map.h5, else 640)")
     parser.add_argument("--max-listed", type=int, default=100, help="list at most this many problems (all are counted)")
     parser.add_argument("--json", default=None, help="also write the report as JSON here")
-    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_no_progress_argument(parser, dest="quiet", deprecated_alias="--quiet")  # --quiet: the old name
 
 
 def run(args: argparse.Namespace) -> int:

@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import argparse
 
-from ematch_jax.cli.options import add_ops_argument
+from ematch_jax.cli.options import add_no_progress_argument, add_ops_argument
 import time
 
 HELP = "synthesise data, train the tiny unified model, evaluate, draw pictures"
@@ -51,7 +51,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of data, initialisation and training (default 0)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="training overrides passed on to `ematch-jax train` (repeatable)")
-    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    add_no_progress_argument(p, help="no progress bars")
     add_ops_argument(p)
 
 
@@ -118,7 +118,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"{data}: already there, kept")
     else:
         _cli(["synth", str(data), "--sequences", str(args.sequences), "--test-sequences", "1", "--seed", str(args.seed),
-              "--height", str(args.height), "--width", str(args.width), "--duration-s", str(args.duration_s), "--force"])
+              "--height", str(args.height), "--width", str(args.width), "--duration-s", str(args.duration_s), "--force",
+              *quiet])
 
     clock.step("2/5 voxel cache")
     _cli(["cache-voxels", "--data", str(data), "--task", "both", "--split", "all", "--out", str(cache), *quiet])

@@ -121,7 +121,8 @@ def run_dsec(args) -> int:
 
     written: dict[str, list[dict]] = {}
     per_seq_count: dict[str, int] = {}
-    bar = tqdm(total=len(indices), desc=f"predict {args.task}", unit="sample", dynamic_ncols=True)
+    bar = tqdm(total=len(indices), desc=f"predict {args.task} [compiling]", unit="sample", dynamic_ncols=True,
+               disable=bool(getattr(args, "no_progress", False)))  # the first forward pass compiles
     try:
         for i, item in _read_ahead(dataset, indices, prefetch=2):
             seq = str(item.get("sequence", "sequence"))
@@ -136,6 +137,7 @@ def run_dsec(args) -> int:
             except DataError as e:
                 raise DataError(f"{root} {seq} sample {i}: {e}") from None
             pred = np.asarray(res[args.task])[0]
+            bar.set_description_str(f"predict {args.task}", refresh=False)  # compiled
             if not np.all(np.isfinite(pred)):
                 raise UserFacingError(f"{args.checkpoint}: non-finite prediction for {seq} sample {i}")
             file_index = int(_scalar(item["file_index"])) if item.get("file_index") is not None else -1

@@ -8,10 +8,13 @@ from __future__ import annotations
 
 import argparse
 
+from ematch_jax.cli.options import task_help
+
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data", required=True, metavar="DIR", help="DSEC-format root (real or synthetic)")
-    p.add_argument("--task", choices=("flow", "disparity"), default="flow", help="default flow")
+    p.add_argument("--task", choices=("flow", "disparity"), default="flow",
+                   help=task_help(("flow", "disparity"), "whose sample to draw (default flow)"))
     p.add_argument("--split", default="train", help="train, val or test (default train)")
     p.add_argument("--sequence", metavar="SEQ", help="only this sequence (index counts within it)")
     p.add_argument("--index", type=int, default=0, help="sample index (default 0)")

@@ -13,20 +13,21 @@ from __future__ import annotations
 
 import argparse
 
-from ematch_jax.cli.options import add_ops_argument, ops_from_args
+from ematch_jax.cli.options import add_no_progress_argument, add_ops_argument, ops_from_args, task_help
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--checkpoint", required=True, help="model directory (import-official or training's export)")
     parser.add_argument("--data", required=True, help="DSEC root (test_events/ and the test timestamp CSVs)")
-    parser.add_argument("--task", required=True, choices=["flow", "disparity"])
+    parser.add_argument("--task", required=True, choices=["flow", "disparity"],
+                        help=task_help(("flow", "disparity"), "which benchmark to write"))
     parser.add_argument("--out", required=True, help="output folder, or a path ending in .zip")
     parser.add_argument("--overwrite", action="store_true", help="recompute PNGs that already exist (default: resume)")
     parser.add_argument("--cache-dir", default=None, help="voxel cache of the test split (cache-voxels), if any")
     parser.add_argument("--x64", action="store_true", help="run the model in float64")
     add_ops_argument(parser)
     parser.add_argument("--keep-parts", action="store_true", help="keep the staging folder after writing a zip")
-    parser.add_argument("--quiet", action="store_true", help="no progress bars")
+    add_no_progress_argument(parser, help="no progress bars", dest="quiet", deprecated_alias="--quiet")  # --quiet: the old name
 
 
 def run(args: argparse.Namespace) -> int:

@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import argparse
 
+from ematch_jax.cli.options import add_no_progress_argument
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("out_dir", metavar="OUT_DIR", help="folder to write (DSEC layout)")
@@ -26,6 +28,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="internal frame rate of the simulator (default: chosen from the scene's motion)")
     parser.add_argument("--force", action="store_true",
                         help="write even into a non-empty folder that is not a synthetic dataset")
+    add_no_progress_argument(parser)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -38,7 +41,7 @@ def run(args: argparse.Namespace) -> int:
         args.out_dir, sequences=args.sequences, seed=args.seed, height=args.height, width=args.width,
         duration_s=args.duration_s, test_sequences=args.test_sequences, val_sequences=args.val_sequences,
         noise_rate_hz=args.noise_rate, refractory_us=args.refractory_us, contrast=args.contrast,
-        distortion=args.distortion, render_hz=args.render_hz, overwrite=args.force, progress=True,
+        distortion=args.distortion, render_hz=args.render_hz, overwrite=args.force, progress=not args.no_progress,
     )
     for s in info["sequences"]:
         print(f"{s['split']:5s} {s['name']}: {s['events']['left']} + {s['events']['right']} events, "

@@ -16,14 +16,15 @@ from __future__ import annotations
 
 import argparse
 
-from ematch_jax.cli.options import OPS_HELP
+from ematch_jax.cli.options import OPS_HELP, add_no_progress_argument, task_help
 
 HELP = "train flow, disparity or unified models"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data", required=True, help="DSEC-format data folder (real DSEC or `ematch-jax synth` output)")
-    parser.add_argument("--task", required=True, choices=["flow", "disparity", "unified"], help="what to train")
+    parser.add_argument("--task", required=True, choices=["flow", "disparity", "unified"],
+                        help=task_help(("flow", "disparity", "unified"), "what to train"))
     parser.add_argument("--recipe", default="tiny", choices=["tiny", "paper-stage1", "paper-stage2"],
                         help="preset of every training setting (default: tiny)")
     parser.add_argument("--workdir", required=True, help="run folder: checkpoints, logs, exports; rerun to resume")
@@ -40,7 +41,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--num-devices", type=int, default=None, help="devices of the data-parallel mesh (default: all)")
     parser.add_argument("--multihost", action="store_true",
                         help="multi-process run: call jax.distributed.initialize() (also EMATCH_MULTIHOST=1)")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_no_progress_argument(parser)
     parser.add_argument("--ops", choices=("auto", "cpu", "xla"), default=None,
                         help=OPS_HELP.replace("the run's outputs", "the workdir's config.json and ops.json") + "; same as --set ops=...")
     parser.add_argument("--print-config", action="store_true", help="print the resolved config and exit")

@@ -70,6 +70,8 @@ class Loader:
         self.batch_size = int(batch_size)
         self.task = task
         self.crop_size = None if crop_size is None else (int(crop_size[0]), int(crop_size[1]))
+        if self.crop_size is not None:
+            self._check_crop(self._frame_size())
         self.augment = bool(augment)
         self.seed = int(seed)
         self.shuffle = bool(shuffle)
@@ -110,6 +112,26 @@ class Loader:
         return order[pos]
 
     # ------------------------------------------------------------------------------ samples
+    def _frame_size(self) -> tuple[int, int] | None:
+        """``(H, W)`` of the dataset's frames where it says without reading a sample (``frame_size()``)."""
+        fs = getattr(self.dataset, "frame_size", None)
+        if not callable(fs):
+            return None
+        try:
+            h, w = fs()[:2]
+            return int(h), int(w)
+        except (OSError, KeyError, IndexError, TypeError, ValueError, AttributeError):
+            return None  # e.g. event files absent (voxel cache only): checked per sample instead
+
+    def _check_crop(self, frame_hw, where: str = "") -> None:
+        """A training crop larger than the frames would be a silent upscale (or zero padding): refuse it."""
+        if frame_hw is None or self.crop_size is None:
+            return
+        (ch, cw), (h, w) = self.crop_size, (int(frame_hw[0]), int(frame_hw[1]))
+        if ch > h or cw > w:
+            raise DataError(f"{_name(self.dataset)}{where}: crop {ch}x{cw} is larger than the frames ({h}x{w}); "
+                            f"choose a crop of at most {h}x{w} (--set crop=HxW)")
+
     def _item(self, index: int) -> dict:
         item = self.dataset[int(index)]
         key = GT_KEY[self.task]
@@ -127,6 +149,7 @@ class Loader:
         item = self._item(index)
         key = GT_KEY[self.task]
         v0, v1 = item["v0"], item["v1"]
+        self._check_crop(v0.shape[:2], f"[{index}]")
         if self.augment:
             rng = np.random.default_rng([self.seed, _AUG_STREAM, int(step), int(slot)])
             params = sample_params(rng, v0.shape[:2], self.crop_size, self.task, self.augment_config)

@@ -7,8 +7,10 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import numbers
 from typing import Any
 
+from ematch_jax.errors import SettingsError
 from ematch_jax.tasks import TASKS
 
 DTYPES = ("float32", "bfloat16", "float16", "float64")
@@ -162,33 +164,87 @@ class EMatchConfig:
         return dict(self.matchers)[task]
 
     # --------------------------------------------------------------- validation
+    @classmethod
+    def parse_field(cls, name: str, text: str, *, key: str | None = None) -> Any:
+        """The value of field ``name`` from a ``--set`` string, parsed strictly by the field's type:
+        booleans ``true``/``false``/``1``/``0``/``yes``/``no``, integers (not ``2.5``), strings
+        (``null`` where ``None`` is allowed), sequences as ``[a, b]``, ``a,b`` or ``axb``, ``matchers``
+        as JSON. A value of the wrong type raises :class:`SettingsError` naming ``key`` (default
+        ``name``); ranges are checked by :meth:`validate`."""
+        key = key or name
+        kind = {f.name: f.type for f in dataclasses.fields(cls)}[name]
+        t = text.strip()
+        low = t.lower()
+        if kind == "bool":
+            if low in ("true", "1", "yes", "false", "0", "no"):
+                return low in ("true", "1", "yes")
+            raise SettingsError(f"{key}={text!r}: expected true or false (also 1/0, yes/no)")
+        if kind == "int":
+            try:
+                return int(t)
+            except ValueError:
+                raise SettingsError(f"{key}={text!r}: expected an integer") from None
+        if kind.startswith("str"):
+            if low in ("null", "none") and "None" in kind:
+                return None
+            return t
+        if kind == "tuple":
+            try:
+                value = json.loads(t)
+            except json.JSONDecodeError:
+                sep = "," if "," in t else ("x" if all(p.strip().isdigit() for p in t.split("x")) else ",")
+                value = [p.strip() for p in t.split(sep) if p.strip()]
+            if not isinstance(value, list):
+                value = [value]
+            return tuple(int(v) if isinstance(v, str) and v.lstrip("-").isdigit() else v for v in value)
+        try:
+            return json.loads(t)
+        except json.JSONDecodeError:
+            raise SettingsError(f"{key}={text!r}: expected JSON (e.g. {{\"flow\": [\"global_2d\", \"local_2d\"]}})") from None
+
     def validate(self) -> None:
         def bad(msg):
-            raise ValueError(f"invalid EMatchConfig: {msg}")
+            raise SettingsError(f"invalid EMatchConfig: {msg}")
 
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if f.type == "bool" and type(v).__name__ not in ("bool", "bool_"):
+                bad(f"{f.name}={v!r}: expected true or false")
+            if f.type == "int" and (isinstance(v, bool) or not isinstance(v, numbers.Integral)):
+                bad(f"{f.name}={v!r}: expected an integer")
+            if f.type.startswith("str") and not (isinstance(v, str) or (v is None and "None" in f.type)):
+                bad(f"{f.name}={v!r}: expected a string")
+            if f.type == "tuple" and f.name != "tasks" and not all(
+                    isinstance(x, numbers.Integral) and not isinstance(x, bool) for x in v):
+                bad(f"{f.name}={list(v)!r}: expected a list of integers")
         if not self.tasks or any(t not in TASKS for t in self.tasks) or len(set(self.tasks)) != len(self.tasks):
-            bad(f"tasks must be a non-empty subset of {TASKS}, got {self.tasks}")
+            bad(f"tasks={list(self.tasks)!r}: expected a non-empty list of distinct tasks of: {', '.join(TASKS)}")
         if self.compat not in COMPAT:
-            bad(f"compat must be one of {COMPAT}, got {self.compat!r}")
+            bad(f"compat={self.compat!r}: expected one of: {', '.join(COMPAT)}")
         if self.precision not in (None, "default", "high", "highest"):
-            bad(f"precision must be None, 'default', 'high' or 'highest', got {self.precision!r}")
+            bad(f"precision={self.precision!r}: expected one of: default, high, highest, or null (the backend's default)")
         from ematch_jax.model.position import TRIG_MODES
 
         if self.position_trig not in TRIG_MODES:
-            bad(f"position_trig must be one of {TRIG_MODES}, got {self.position_trig!r}")
+            bad(f"position_trig={self.position_trig!r}: expected one of: {', '.join(TRIG_MODES)}")
         if self.dtype not in DTYPES:
-            bad(f"dtype must be one of {DTYPES}, got {self.dtype!r}")
-        if self.bins < 1 or self.groups < 1 or (self.use_trn and self.bins % self.groups):
-            bad(f"bins ({self.bins}) must be divisible by groups ({self.groups})")
+            bad(f"dtype={self.dtype!r}: expected one of: {', '.join(DTYPES)}")
+        if self.groups < 1:
+            bad(f"groups={self.groups}: expected an integer >= 1")
+        if self.bins < 1 or (self.use_trn and self.bins % self.groups):
+            g = self.groups if self.use_trn else 1
+            bad(f"bins={self.bins}: expected a positive multiple of groups={g} (divisible by groups: {g}, {2 * g}, "
+                f"{3 * g}, ...)")
         if len(self.trn_dims) != 4 or min(self.trn_dims) < 1:
-            bad(f"trn_dims must be 4 positive widths, got {self.trn_dims}")
+            bad(f"trn_dims={list(self.trn_dims)}: expected 4 integers >= 1 (the widths of the four ConvGRUs)")
         if self.num_heads != 1:
-            bad("only num_heads=1 is implemented (as in the release)")
+            bad(f"num_heads={self.num_heads}: expected 1 (the only one implemented, as in the release)")
         n = self.num_scales
         if len(self.attn_splits) < n or len(self.match_radius) < n:
-            bad(f"attn_splits and match_radius need {n} entries")
+            bad(f"attn_splits={list(self.attn_splits)}, match_radius={list(self.match_radius)}: expected {n} entries each "
+                "(one per scale)")
         if min(self.attn_splits[:n]) < 1:
-            bad(f"attn_splits must be >= 1, got {self.attn_splits}")
+            bad(f"attn_splits={list(self.attn_splits)}: expected integers >= 1")
         from ematch_jax.model import _matcher_registry
 
         recorded = dict(self.matcher_modules)
@@ -209,16 +265,19 @@ class EMatchConfig:
                     if name not in known:
                         bad(f"unknown matcher {name!r} for {task} (known: {sorted(known)}; "
                             "a fork's matcher needs ematch_jax.model.matching.register_matcher)")
-        if len(self.motion_channels) != 5:
-            bad(f"motion_channels must have 5 entries, got {self.motion_channels}")
+        if len(self.motion_channels) != 5 or min(self.motion_channels) < 1:
+            bad(f"motion_channels={list(self.motion_channels)}: expected 5 integers >= 1 (convc1, convc2, convf1, convf2, out)")
         if self.motion_channels[4] <= 2:
-            bad("motion_channels[4] must exceed the displacement channels")
+            bad(f"motion_channels={list(self.motion_channels)}: expected the last (out) > 2, the displacement channels")
         for name in ("feature_channels", "hidden_dim", "context_dim", "fpn_channels",
                      "upsampler_channels", "upsample_factor", "ffn_expansion"):
             if getattr(self, name) < 1:
-                bad(f"{name} must be positive")
-        if self.num_blocks < 0 or self.num_refine < 0 or self.corr_radius < 1:
-            bad("num_blocks and num_refine must be >= 0 and corr_radius >= 1")
+                bad(f"{name}={getattr(self, name)}: expected an integer >= 1")
+        for name, lo in (("num_blocks", 0), ("num_refine", 0), ("corr_radius", 1)):
+            if getattr(self, name) < lo:
+                bad(f"{name}={getattr(self, name)}: expected an integer >= {lo}")
+        if min(self.match_radius[:n]) < 0:
+            bad(f"match_radius={list(self.match_radius)}: expected integers >= 0")
 
     # ----------------------------------------------------------- serialisation
     def to_dict(self) -> dict:

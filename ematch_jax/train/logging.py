@@ -69,6 +69,16 @@ class MetricsLog:
             self._tb = None
 
 
+#: what a progress bar shows while it does not move: the first step's compilation, the validation, the exports
+STAGES = ("compiling", "validating", "exporting", "saving checkpoints")
+
+
+def show_stage(bar, base: str, stage: str | None = None) -> None:
+    """Describe tqdm ``bar`` as ``base`` or, during a stage of :data:`STAGES` (or any text),
+    ``'base [stage]'``; redrawn at once (a disabled bar ignores it)."""
+    bar.set_description_str(f"{base} [{stage}]" if stage else base, refresh=True)
+
+
 def read_metrics(workdir) -> list[dict]:
     """All records of ``workdir/metrics.jsonl`` (skipping a torn last line)."""
     path = Path(workdir) / METRICS_FILE

@@ -11,16 +11,30 @@ Presets (:data:`RECIPES`, :func:`get_recipe`):
 
 ``--set key=value`` overrides any field (:func:`apply_overrides`); ``model.<field>=value`` goes to the
 model config (``EMatchConfig`` fields, e.g. ``model.use_sca=false``, ``model.remat=true``,
-``model.dtype=bfloat16``). Values are parsed as JSON when they parse (``true``, ``3e-4``, ``[96,128]``,
-``null``), else taken as strings; ``crop=96x128`` and ``crop=96,128`` work too.
+``model.dtype=bfloat16``). Values are parsed by the field's type, strictly: booleans take only
+``true``/``false``, ``1``/``0``, ``yes``/``no`` (any case); integers reject ``2.5``; numbers reject ``abc``;
+``null`` only where the field may be empty; ``crop=96x128``, ``crop=96,128`` and ``crop=[96,128]`` work.
+:meth:`TrainConfig.validate` then checks every field against its type and range (:data:`FIELD_RULES`);
+a bad value is a one-line :class:`~ematch_jax.errors.SettingsError` naming the key, the value and what
+is allowed, raised before anything is written to a workdir.
 """
 from __future__ import annotations
 
 import dataclasses
 import json
+import math
+import numbers
+import os
 from typing import Any
 
+from ematch_jax.errors import SettingsError
+
 MODES = ("flow", "disparity", "unified")
+OPS_CHOICES = ("auto", "cpu", "xla")
+#: the model's spatial stride: every crop side must be a multiple of it (a model config may ask for more,
+#: ``EMatchConfig.stride``, checked by :meth:`TrainConfig.model_config`)
+CROP_MULTIPLE = 32
+SEED_MAX = 2**31 - 1
 
 #: fields that may differ between the run in a workdir and a resumed run (everything else must match)
 RESUME_SAFE_FIELDS = frozenset(
@@ -29,6 +43,240 @@ RESUME_SAFE_FIELDS = frozenset(
      "ckpt_async", "ops"}
 )
 
+
+# ----------------------------------------------------------------------------------------- field rules
+_NULL = ("null", "none")
+_TRUE, _FALSE = ("true", "1", "yes"), ("false", "0", "no")
+
+
+class _Rule:
+    """Type and range of one setting: ``parse`` reads a ``--set`` value strictly, ``check`` tests (and
+    normalises) a value; both raise a one-line :class:`SettingsError` naming the key, the value and
+    :meth:`describe` (what is allowed)."""
+
+    optional = False  # None (``null``) allowed
+    note = ""
+
+    def _describe(self) -> str:
+        raise NotImplementedError
+
+    def describe(self) -> str:
+        text = self._describe()
+        if self.note:
+            text += f" ({self.note})"
+        return text + (", or null" if self.optional and "null" not in self.note else "")
+
+    def _parse(self, text: str) -> Any:
+        return text
+
+    def _check(self, value: Any) -> Any:
+        """The normalised value, or raise ``ValueError`` / ``TypeError``."""
+        raise NotImplementedError
+
+    def fail(self, key: str, shown: Any) -> SettingsError:
+        return SettingsError(f"{key}={shown!r}: expected {self.describe()}")
+
+    def parse(self, key: str, text: str) -> Any:
+        t = text.strip()
+        if t.lower() in _NULL:
+            if self.optional:
+                return None
+            raise self.fail(key, text)
+        try:
+            return self.check(key, self._parse(t))
+        except SettingsError:
+            raise self.fail(key, text) from None
+        except (ValueError, TypeError, json.JSONDecodeError):
+            raise self.fail(key, text) from None
+
+    def check(self, key: str, value: Any) -> Any:
+        if value is None and self.optional:
+            return None
+        try:
+            return self._check(value)
+        except (ValueError, TypeError):
+            raise self.fail(key, value) from None
+
+
+class _Bool(_Rule):
+    def _describe(self):
+        return "true or false (also 1/0, yes/no)"
+
+    def _parse(self, text):
+        low = text.lower()
+        if low in _TRUE:
+            return True
+        if low in _FALSE:
+            return False
+        raise ValueError(text)
+
+    def _check(self, value):
+        if type(value).__name__ in ("bool", "bool_"):  # Python or NumPy bool; never 0/1 or a string
+            return bool(value)
+        raise TypeError(value)
+
+
+def _bounds(lo, hi, lo_open=False, hi_open=False) -> str:
+    lo, hi = (v if v is None or not float(v).is_integer() else int(v) for v in (lo, hi))
+    if lo is not None and hi is not None:
+        return f"in {'(' if lo_open else '['}{lo}, {hi}{')' if hi_open else ']'}"
+    if lo is not None:
+        return f"{'>' if lo_open else '>='} {lo}"
+    if hi is not None:
+        return f"{'<' if hi_open else '<='} {hi}"
+    return ""
+
+
+class _Number(_Rule):
+    def __init__(self, lo=None, hi=None, *, lo_open=False, hi_open=False, optional=False, note="", integer=False):
+        self.lo, self.hi, self.lo_open, self.hi_open = lo, hi, lo_open, hi_open
+        self.optional, self.note, self.integer = optional, note, integer
+
+    def _describe(self):
+        return " ".join(p for p in ("an integer" if self.integer else "a number",
+                                    _bounds(self.lo, self.hi, self.lo_open, self.hi_open)) if p)
+
+    def _parse(self, text):
+        if self.integer:
+            try:
+                return int(text)
+            except ValueError:
+                f = float(text)  # 4e5 is an integer, 2.5 is not
+                if not f.is_integer():
+                    raise
+                return int(f)
+        return float(text)
+
+    def _check(self, value):
+        if isinstance(value, bool) or not isinstance(value, numbers.Real):
+            raise TypeError(value)
+        if self.integer:
+            if not isinstance(value, numbers.Integral):
+                if not float(value).is_integer():
+                    raise ValueError(value)
+            value = int(value)
+        else:
+            value = float(value)
+            if not math.isfinite(value):
+                raise ValueError(value)
+        lo, hi = self.lo, self.hi
+        if lo is not None and (value < lo or (self.lo_open and value == lo)):
+            raise ValueError(value)
+        if hi is not None and (value > hi or (self.hi_open and value == hi)):
+            raise ValueError(value)
+        return value
+
+
+def _int(lo=None, hi=None, **kw) -> _Number:
+    return _Number(lo, hi, integer=True, **kw)
+
+
+class _Str(_Rule):
+    def __init__(self, *, optional=False, note=""):
+        self.optional, self.note = optional, note
+
+    def _describe(self):
+        return "a string"
+
+    def _check(self, value):
+        if isinstance(value, os.PathLike):
+            value = os.fspath(value)
+        if not isinstance(value, str):
+            raise TypeError(value)
+        return value
+
+
+class _Choice(_Rule):
+    """One of ``builtin`` names, or of a registry ``registry()`` (imported only when a name is not
+    built in), or a name ``extra_ok`` accepts (described by ``extra``)."""
+
+    def __init__(self, builtin, registry=None, *, extra_ok=None, extra=""):
+        self.builtin, self.registry, self.extra_ok, self.extra = tuple(builtin), registry, extra_ok, extra
+
+    def names(self) -> list:
+        return list(self.registry()) if self.registry is not None else list(self.builtin)
+
+    def _describe(self):
+        return "one of: " + ", ".join(self.names()) + (f" ({self.extra})" if self.extra else "")
+
+    def _check(self, value):
+        if not isinstance(value, str):
+            raise TypeError(value)
+        if value in self.builtin or (self.extra_ok is not None and self.extra_ok(value)):
+            return value
+        if self.registry is not None and value in self.registry():
+            return value
+        raise ValueError(value)
+
+
+class _Crop(_Rule):
+    optional = True
+
+    def _describe(self):
+        return (f"HxW, two multiples of {CROP_MULTIPLE} (e.g. 96x128; [96, 128] and 96,128 work too), "
+                "or null (the full frames)")
+
+    def describe(self):
+        return self._describe()
+
+    def _parse(self, text):
+        value = parse_value(text)
+        if not isinstance(value, list):
+            raise ValueError(text)
+        return value
+
+    def _check(self, value):
+        if isinstance(value, (str, bytes)) or not hasattr(value, "__len__") or len(value) != 2:
+            raise TypeError(value)
+        out = []
+        for c in value:
+            if isinstance(c, bool) or not isinstance(c, numbers.Integral):
+                raise TypeError(value)
+            c = int(c)
+            if c < CROP_MULTIPLE or c % CROP_MULTIPLE:
+                raise ValueError(value)
+            out.append(c)
+        return tuple(out)
+
+    def fail(self, key, shown):
+        if isinstance(shown, (list, tuple)) and len(shown) == 2:
+            shown = "x".join(str(c) for c in shown)
+        return SettingsError(f"{key}={shown!r}: expected {self.describe()}")
+
+
+class _Dict(_Rule):
+    def _describe(self):
+        return "a dict of EMatchConfig fields (--set model.<field>=value)"
+
+    def _parse(self, text):
+        raise ValueError(text)
+
+    def _check(self, value):
+        if not isinstance(value, dict):
+            raise TypeError(value)
+        return dict(value)
+
+
+def _model_presets():
+    from ematch_jax.model.config import PRESETS
+
+    return sorted(PRESETS)
+
+
+def _loss_names():
+    from ematch_jax.train.losses import LOSSES
+
+    return sorted(LOSSES)
+
+
+def _sharding_rules():
+    from ematch_jax.train.sharding import PARAM_RULES
+
+    return list(PARAM_RULES)
+
+
+_LOSS = dict(registry=_loss_names, extra_ok=lambda v: ":" in v or v == "default",
+             extra="register_loss adds names; 'module:function' records a loss function passed to train()")
 
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
@@ -96,8 +344,10 @@ class TrainConfig:
     ops: str = "auto"
 
     def __post_init__(self):
-        object.__setattr__(self, "crop", tuple(int(c) for c in self.crop) if self.crop else None)
-        object.__setattr__(self, "model", dict(self.model or {}))
+        if not self.crop and isinstance(self.crop, (tuple, list)):
+            object.__setattr__(self, "crop", None)  # () / []: the full frames, as before
+        if self.model is None:
+            object.__setattr__(self, "model", {})
         self.validate()
 
     # --------------------------------------------------------------- derived
@@ -119,22 +369,36 @@ class TrainConfig:
 
         overrides = dict(self.model)
         overrides.setdefault("tasks", self.tasks)
-        return get_config(self.model_preset, **overrides)
+        try:
+            cfg = get_config(self.model_preset, **overrides)
+        except SettingsError as e:
+            given = ", ".join(f"model.{k}={v!r}" for k, v in self.model.items())
+            raise SettingsError(f"{e}" + (f" (from {given})" if given else "")) from None
+        except TypeError as e:  # e.g. a list where a number belongs
+            raise SettingsError(f"model settings {self.model}: {e}") from None
+        if cfg.bins != self.bins:
+            key, value = ("model.bins", cfg.bins) if "bins" in self.model else ("bins", self.bins)
+            raise SettingsError(
+                f"{key}={value!r}: the data's voxel bins (bins={self.bins}) must equal the model's input bins "
+                f"(model.bins={cfg.bins}); set both, e.g. --set bins={value} --set model.bins={value} "
+                f"(model.bins must be a multiple of model.groups={cfg.groups})")
+        if self.crop is not None and any(c % cfg.stride for c in self.crop):
+            raise SettingsError(f"crop='{self.crop[0]}x{self.crop[1]}': expected HxW, two multiples of {cfg.stride} "
+                                f"(this model's stride, EMatchConfig.stride)")
+        return cfg
 
     def validate(self) -> None:
-        def bad(msg):
-            raise ValueError(f"invalid training config: {msg}")
-
-        if self.mode not in MODES:
-            bad(f"mode must be one of {MODES}, got {self.mode!r}")
-        if self.steps < 0 or self.batch_size < 1:
-            bad("steps must be >= 0 and batch_size >= 1")
-        if self.crop is not None and (len(self.crop) != 2 or min(self.crop) < 1):
-            bad(f"crop must be (H, W), got {self.crop}")
-        if self.ckpt_every < 1 or self.log_every < 1 or self.keep_last < 1:
-            bad("ckpt_every, log_every and keep_last must be >= 1")
-        if not 0.0 <= self.pct_start < 1.0:
-            bad(f"pct_start must be in [0, 1), got {self.pct_start}")
+        """Check every field against its type and range (:data:`FIELD_RULES`; ints and crops are
+        normalised, e.g. ``lr=1`` -> ``1.0``, ``crop=[96, 128]`` -> ``(96, 128)``); a bad one raises a
+        one-line :class:`~ematch_jax.errors.SettingsError` (a ``ValueError``) naming the key, the
+        value and what is allowed. Runs on construction and on every ``replace``."""
+        for f in dataclasses.fields(self):
+            rule = FIELD_RULES[f.name]
+            value = rule.check(f.name, getattr(self, f.name))
+            object.__setattr__(self, f.name, value)
+        if self.num_devices is not None and self.batch_size % self.num_devices:
+            raise SettingsError(f"batch_size={self.batch_size}: expected a multiple of num_devices={self.num_devices} "
+                                "(the global batch is split evenly over the devices)")
 
     # ----------------------------------------------------------- serialisation
     def to_dict(self) -> dict:
@@ -148,12 +412,55 @@ class TrainConfig:
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(d) - names)
         if unknown:
-            raise ValueError(f"unknown training config fields: {unknown}")
+            raise SettingsError(f"unknown training config fields: {unknown} (fields: {', '.join(sorted(names))})")
         return cls(**d)
 
     def replace(self, **kw) -> "TrainConfig":
         return dataclasses.replace(self, **kw)
 
+
+#: type and range of every :class:`TrainConfig` field (what ``validate`` checks and ``--set`` parses)
+FIELD_RULES: dict[str, _Rule] = {
+    "mode": _Choice(MODES),
+    "data": _Str(),
+    "workdir": _Str(),
+    "recipe": _Str(),
+    "init_from": _Str(optional=True),
+    "model_preset": _Choice(("paper", "tiny"), registry=_model_presets),
+    "model": _Dict(),
+    "batch_size": _int(1),
+    "crop": _Crop(),
+    "augment": _Bool(),
+    "bins": _int(1),
+    "cache_dir": _Str(optional=True),
+    "prefetch": _int(0, note="batches loaded ahead; 0 = none"),
+    "seed": _int(0, SEED_MAX),
+    "steps": _int(1),
+    "lr": _Number(0, lo_open=True),
+    "pct_start": _Number(0, 1, hi_open=True),
+    "div_factor": _Number(0, lo_open=True),
+    "final_div_factor": _Number(0, lo_open=True),
+    "schedule_extra": _int(0, optional=True, note="null = 10000, 20000 unified"),
+    "weight_decay": _Number(0),
+    "grad_clip": _Number(0, note="0 = no clipping"),
+    "gamma": _Number(0, 1, lo_open=True),
+    "max_value": _Number(0, lo_open=True),
+    "loss_flow": _Choice(("l1", "smooth_l1", "l2", "epe"), **_LOSS),
+    "loss_disparity": _Choice(("l1", "smooth_l1", "l2", "epe"), **_LOSS),
+    "log_every": _int(1),
+    "ckpt_every": _int(1),
+    "keep_last": _int(1),
+    "ckpt_async": _Bool(),
+    "val_every": _int(0, note="0 = never"),
+    "val_max_samples": _int(1, optional=True, note="null = all"),
+    "progress": _Bool(),
+    "tensorboard": _Bool(),
+    "num_devices": _int(1, optional=True, note="null = all"),
+    "sharding": _Choice(("replicated", "fsdp"), registry=_sharding_rules),
+    "multihost": _Bool(),
+    "compile_cache": _Str(optional=True, note="'' = off, null = the default folder"),
+    "ops": _Choice(OPS_CHOICES),
+}
 
 RECIPES: dict[str, dict[str, Any]] = {
     "paper-stage1": dict(model_preset="paper", steps=400_000, crop=(288, 384), batch_size=4, lr=3e-4, pct_start=0.01,
@@ -191,7 +498,9 @@ def parse_value(text: str) -> Any:
 def apply_overrides(cfg: TrainConfig, items: list[str] | None) -> TrainConfig:
     """Apply ``key=value`` strings (``--set``); ``model.<field>`` goes to the model overrides.
 
-    Unknown keys raise ``ValueError`` naming the known ones.
+    Values are parsed by the field's type (:data:`FIELD_RULES`; ``model.<field>`` by
+    ``EMatchConfig.parse_field``). Unknown keys and bad values raise :class:`SettingsError` (a
+    ``ValueError``) naming the key and what is allowed.
     """
     if not items:
         return cfg
@@ -200,23 +509,22 @@ def apply_overrides(cfg: TrainConfig, items: list[str] | None) -> TrainConfig:
     model = dict(cfg.model)
     for item in items:
         if "=" not in item:
-            raise ValueError(f"--set {item!r}: expected key=value")
+            raise SettingsError(f"--set {item!r}: expected key=value")
         key, text = item.split("=", 1)
         key = key.strip()
-        value = parse_value(text)
         if key.startswith("model."):
             name = key[len("model."):]
-            from ematch_jax.model import EMatchConfig
+            from ematch_jax.model.config import EMatchConfig
 
             known = {f.name for f in dataclasses.fields(EMatchConfig)}
             if name not in known:
-                raise ValueError(f"--set {key}: EMatchConfig has no field {name!r} (fields: {', '.join(sorted(known))})")
-            model[name] = value
+                raise SettingsError(f"--set {key}: EMatchConfig has no field {name!r} (fields: {', '.join(sorted(known))})")
+            model[name] = EMatchConfig.parse_field(name, text, key=key)
             continue
         key = key.replace("-", "_")
         if key not in fields or key == "model":
-            raise ValueError(f"--set {key}: unknown training setting (settings: {', '.join(sorted(fields))})")
-        kw[key] = value
+            raise SettingsError(f"--set {key}: unknown training setting (settings: {', '.join(sorted(set(fields) - {'model'}))})")
+        kw[key] = FIELD_RULES[key].parse(key, text)
     return cfg.replace(model=model, **kw)
 
 

@@ -40,7 +40,10 @@ def make_mesh(num_devices: int | None = None) -> jax.sharding.Mesh:
     devices = jax.devices()
     n = len(devices) if num_devices is None else int(num_devices)
     if not 1 <= n <= len(devices):
-        raise ValueError(f"asked for {n} devices, {len(devices)} available")
+        from ematch_jax.errors import SettingsError
+
+        raise SettingsError(f"num_devices={n}: expected 1 to {len(devices)} (this machine has {len(devices)} "
+                            f"{jax.default_backend()} device(s)), or none for all of them")
     return jax.make_mesh((n,), (DATA_AXIS,), axis_types=(jax.sharding.AxisType.Auto,), devices=devices[:n])
 
 
