@@ -3,13 +3,17 @@
 Full-resolution inference (no crop), a progress bar, a table in the paper's column order
 (flow: EPE 1PE 2PE 3PE AE; disparity: MAE 1PE 2PE RMSE), and a JSON file with the overall and
 per-sequence numbers in both conventions (pooled over pixels, averaged per frame), one record per frame,
-and what was evaluated.
+and what was evaluated. For flow, also the flow-warp score of each prediction (Stoffregen et al., ECCV 2020;
+needs no ground truth, > 1 = the flow sharpens the events, zero flow = 1; :mod:`ematch_jax.eval.warp_score`):
+``overall.flow_warp_score`` and ``sequences.<name>.flow_warp_score`` (``mean``, ``median``, ``frames``,
+``frames_scored``, ``fraction_above_1``), ``frames[k].flow_warp_score``, and its definition under the top-level
+``flow_warp_score``; ``--no-warp-score`` skips it.
 """
 from __future__ import annotations
 
 import argparse
 
-from ematch_jax.cli.options import add_ops_argument, ops_from_args
+from ematch_jax.cli.options import add_ops_argument, ops_from_args, task_help
 from ematch_jax.io.files import write_json_atomic
 
 
@@ -22,7 +26,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="value of --baseline constant-disparity (default: median of the train split's ground truth)")
     p.add_argument("--data", required=True, metavar="DIR", help="DSEC-format root (real or synthetic)")
     p.add_argument("--split", default="val", help="train, val or test (test only where ground truth exists; default val)")
-    p.add_argument("--task", required=True, choices=("flow", "disparity"))
+    p.add_argument("--task", required=True, choices=("flow", "disparity"),
+                   help=task_help(("flow", "disparity"), "what to evaluate"))
     p.add_argument("--out", required=True, metavar="JSON", help="where to write the metrics (JSON)")
     p.add_argument("--sequences", nargs="+", metavar="SEQ", help="only these sequences")
     p.add_argument("--max-samples", type=int, metavar="N", help="only the first N samples (smoke runs)")
@@ -35,6 +40,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="panels per sequence with --pictures (default 2)")
     p.add_argument("--x64", action="store_true", help="run the network in float64")
     add_ops_argument(p)
+    p.add_argument("--no-warp-score", action="store_true",
+                   help="flow: skip the ground-truth-free flow-warp score (it re-reads each sample's events)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -120,11 +127,15 @@ def run(args: argparse.Namespace) -> int:
                          gt=item.get(gt_key), valid=item.get("valid"), title=f"{seq} {fid}")
 
     result = evaluate(predict_fn, dataset, args.task, batch_size=args.batch_size, max_samples=args.max_samples,
-                      progress=not args.no_progress, callback=callback)
+                      progress=not args.no_progress, callback=callback,
+                      warp_score=args.task == "flow" and not args.no_warp_score)
 
     print(format_table(result, "pooled"))
     print()
     print(format_table(result, "per_frame"))
+    if "flow_warp_score" in result:
+        print()
+        print(_warp_score_table(result))
     report = {
         "evaluated": {
             **what,
@@ -143,11 +154,30 @@ def run(args: argparse.Namespace) -> int:
             "seconds": round(result["seconds"], 3),
         },
         **{k: result[k] for k in ("task", "columns", "convention", "overall", "sequences")},
+        **({"flow_warp_score": result["flow_warp_score"]} if "flow_warp_score" in result else {}),
         "frames": result["frames_detail"],
     }
     out = write_json_atomic(args.out, report)
     print(f"wrote {out}")
     return 0
+
+
+def _warp_score_table(result) -> str:
+    """Per-sequence and overall mean flow-warp score beside the pooled EPE."""
+    rows = list(result["sequences"].items()) + [("overall", result["overall"])]
+    width = max([len("sequence")] + [len(n) for n, _ in rows])
+    head = f"{'sequence':<{width}}  {'EPE':>7}  {'warp':>7}  {'>1':>6}"
+    lines = ["[flow-warp score: var(warped) / var(unwarped), > 1 sharpens, zero flow = 1; no ground truth used]",
+             head, "-" * len(head)]
+    for name, r in rows:
+        epe, ws = r["pooled"].get("EPE"), r.get("flow_warp_score", {})
+        cells = [f"{'-':>7}" if epe is None else f"{epe:7.3f}",
+                 f"{'-':>7}" if ws.get("mean") is None else f"{ws['mean']:7.3f}",
+                 f"{'-':>6}" if ws.get("fraction_above_1") is None else f"{100 * ws['fraction_above_1']:5.0f}%"]
+        if name == "overall":
+            lines.append("-" * len(head))
+        lines.append(f"{name:<{width}}  " + "  ".join(cells))
+    return "\n".join(lines)
 
 
 def _open(task, root, split, sequences, bins, cache_dir):

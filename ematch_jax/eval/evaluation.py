@@ -112,13 +112,18 @@ def iterate_predictions(predict_fn: PredictFn, dataset, task: str, *, indices: S
 
 def evaluate(predict_fn: PredictFn, dataset, task: str, *, batch_size: int = 1, max_samples: int | None = None,
              progress: bool = True, prefetch: int = 2,
-             callback: Callable[[int, dict, np.ndarray], None] | None = None) -> dict[str, Any]:
+             callback: Callable[[int, dict, np.ndarray], None] | None = None,
+             warp_score: bool = False) -> dict[str, Any]:
     """Score ``predict_fn`` on every sample of ``dataset`` (or its first ``max_samples``) for ``task``.
 
     Returns the :meth:`~ematch_jax.eval.metrics.MetricAccumulator.summary` (``overall`` and ``sequences``, each with
     ``pooled`` and ``per_frame`` metrics, ``frames``, ``valid_pixels``), plus ``frames_detail`` (one record per
     sample), ``samples`` and ``seconds``. ``callback(index, item, pred)`` is called per sample (pictures, files).
     A dataset without ground truth for ``task`` (e.g. DSEC's test split) raises :class:`DataError`.
+    ``warp_score=True`` (flow, a DSEC-format reader) also scores each prediction without ground truth, by the
+    flow-warp loss of Stoffregen et al. (:mod:`ematch_jax.eval.warp_score`; it re-reads each sample's reference
+    window of events): ``overall`` and each sequence get ``flow_warp_score`` (mean, median, ...), each
+    ``frames_detail`` record its score, and ``result["flow_warp_score"]`` the definition.
     """
     _check_task(task)
     n = len(dataset)
@@ -134,11 +139,20 @@ def evaluate(predict_fn: PredictFn, dataset, task: str, *, batch_size: int = 1, 
     if callable(gt_fn) and not gt_fn(0):  # fail before any inference (e.g. DSEC's test split)
         raise DataError(f"{_describe(dataset)}: no {key} ground truth (the test split of real DSEC has none; "
                         "evaluate 'val' instead)")
+    scorer = None
+    if warp_score and task == "flow":
+        from ematch_jax.eval.warp_score import WarpScoreCollector, can_score
+
+        if not can_score(dataset):
+            raise UserFacingError(f"{_describe(dataset)}: the flow-warp score needs the raw events of each sample "
+                                  "(a DSEC-format reader); evaluate without it")
+        scorer = WarpScoreCollector(dataset)
     bar = None
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=n, desc=f"eval {task}", unit="sample", dynamic_ncols=True)
+        # the first forward pass compiles (minutes cold for the paper model): say so rather than sit at 0/N
+        bar = tqdm(total=n, desc=f"eval {task} [compiling]", unit="sample", dynamic_ncols=True)
     t0 = time.perf_counter()
     try:
         for i, item, pred in iterate_predictions(predict_fn, dataset, task, indices=range(n), batch_size=batch_size,
@@ -150,20 +164,28 @@ def evaluate(predict_fn: PredictFn, dataset, task: str, *, batch_size: int = 1, 
             valid = item.get("valid")
             acc.add(pred, gt, None if valid is None else np.asarray(valid, bool),
                     sequences=str(item.get("sequence", "")), ids=[frame_id(item, i)])
+            if scorer is not None:
+                scorer.add(i, item, pred)
             if callback is not None:
                 callback(i, item, pred)
             if bar is not None:
+                if bar.n == 0:
+                    bar.set_description_str(f"eval {task}", refresh=False)
                 bar.update(1)
                 first = acc.columns[0]
                 value = acc.pooled()[first]
                 if value is not None:
                     bar.set_postfix({first: f"{value:.3f}"}, refresh=False)
     finally:
+        if scorer is not None:
+            scorer.close()
         if bar is not None:
             bar.close()
     seconds = time.perf_counter() - t0
     out = acc.summary()
     out["frames_detail"] = acc.frames()
+    if scorer is not None:
+        scorer.attach(out)
     out["samples"] = len(acc)
     out["seconds"] = seconds
     return out
