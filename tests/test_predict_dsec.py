@@ -47,6 +47,11 @@ def test_predict_dsec_sequence(synth_root, tiny_model_dir, reuse_predictor, tmp_
     ref = reuse_predictor(items[0]["v0"][None], items[0]["v1"][None], task="flow")["flow"][0]
     np.testing.assert_allclose(first["flow"], ref, atol=1e-5)
     assert len(list((out / seq).glob("*.png"))) == len(items)  # pictures beside
+    # the score without ground truth, per sample and summarised
+    from ematch_jax.eval.warp_score import sample_flow_warp_score
+
+    assert float(first["flow_warp_score"]) == pytest.approx(sample_flow_warp_score(ds, 0, first["flow"]))
+    assert manifest["flow_warp_score"]["frames"] == len(items) and len(manifest["checkpoint_parameters"]) == 32
 
 
 def test_predict_dsec_test_split_names_files_by_file_index(synth_root, tiny_model_dir, reuse_predictor, tmp_path):

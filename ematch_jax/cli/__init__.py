@@ -15,7 +15,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "show-voxels": ("ematch_jax.cli.show_voxels", "draw the voxel grids of one DSEC-format sample"),
     "cache-voxels": ("ematch_jax.cli.cache_voxels", "precompute voxel grids of a DSEC-format set"),
     "import-official": ("ematch_jax.cli.import_official", "convert a released PyTorch .pth to an Orbax checkpoint (no torch)"),
-    "predict": ("ematch_jax.cli.predict", "run a checkpoint on voxels, a DSEC sequence or a raw events.h5"),
+    "predict": ("ematch_jax.cli.predict", "run a checkpoint on voxels, a DSEC sequence, a raw events.h5 or a whole recording"),
     "train": ("ematch_jax.cli.train", "train flow, disparity or unified models"),
     "eval": ("ematch_jax.cli.evaluate", "evaluate a checkpoint on a DSEC-format split"),
     "submit": ("ematch_jax.cli.submit", "write a DSEC test-set submission"),

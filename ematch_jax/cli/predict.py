@@ -15,15 +15,16 @@ from __future__ import annotations
 
 import argparse
 
-from ematch_jax.cli.options import add_ops_argument, ops_from_args
+from ematch_jax.cli.options import add_no_progress_argument, add_ops_argument, ops_from_args, task_help
 
-HELP = "run a checkpoint on voxels, a DSEC sequence or a raw events.h5"
+HELP = "run a checkpoint on voxels, a DSEC sequence, a raw events.h5 or a whole recording"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--checkpoint", required=True, metavar="DIR",
                         help="model directory (from import-official or training's export)")
-    parser.add_argument("--task", required=True, choices=("flow", "disparity"))
+    parser.add_argument("--task", required=True, choices=("flow", "disparity"),
+                        help=task_help(("flow", "disparity"), "what to predict (the model needs that head)"))
     parser.add_argument("--out", required=True, metavar="PATH",
                         help="output: OUT.npz with --voxels, a folder with --data / --events-h5")
     parser.add_argument("--all-predictions", action="store_true",
@@ -42,6 +43,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--sequence", metavar="SEQ", help="sequence name (default: every sequence of the split)")
     g.add_argument("--max-samples", type=int, metavar="N", help="at most N samples per sequence")
     g.add_argument("--no-pictures", action="store_true", help="write the .npz predictions only, no pictures")
+    add_no_progress_argument(g)
 
     g = parser.add_argument_group("raw events mode")
     g.add_argument("--events-h5", metavar="FILE", help="events.h5 (left camera / flow camera)")
@@ -54,17 +56,28 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--height", type=int, default=480, help="sensor height (default 480)")
     g.add_argument("--width", type=int, default=640, help="sensor width (default 640)")
 
+    g = parser.add_argument_group("recording mode (flow across a whole recording: ematch_jax.cli.predict_recording)")
+    g.add_argument("--recording", metavar="FILE", help="a recording: EVT 2.0/3.0 .raw, .aedat4, .es, .dat, CSV "
+                   "t,x,y,p, .npz or DSEC events.h5 (--t0/--t1 bound it, microseconds of the file's clock)")
+    g.add_argument("--dt", default="100ms", metavar="DURATION", help="window length (default 100ms; us, ms or s)")
+    g.add_argument("--every", metavar="DURATION", help="one flow every DURATION (default: --dt; --dt must be a "
+                   "whole multiple of it)")
+    g.add_argument("--sensor-size", metavar="WxH", help="sensor size for files without one in their header (CSV, "
+                   ".npz); default: from the header, else the largest coordinates + 1")
+    g.add_argument("--no-video", action="store_true", help="no flow.mp4 / flow.gif")
+    g.add_argument("--no-reuse", action="store_true", help=argparse.SUPPRESS)  # the whole network per pair (benchmarks)
+
 
 def _mode(args) -> str:
     from ematch_jax.errors import UserFacingError
 
-    chosen = [name for name, flag in (("voxels", args.voxels), ("dsec", args.data), ("events", args.events_h5))
-              if flag is not None]
+    flags = {"voxels": "voxels", "dsec": "data", "events": "events-h5", "recording": "recording"}
+    chosen = [name for name, flag in (("voxels", args.voxels), ("dsec", args.data), ("events", args.events_h5),
+                                      ("recording", args.recording)) if flag is not None]
     if len(chosen) != 1:
         raise UserFacingError(
-            "choose exactly one input: --voxels IN.npz, --data DIR or --events-h5 FILE"
-            + (f" (got {', '.join('--' + {'voxels': 'voxels', 'dsec': 'data', 'events': 'events-h5'}[c] for c in chosen)})"
-               if chosen else ""))
+            "choose exactly one input: --voxels IN.npz, --data DIR, --events-h5 FILE or --recording FILE"
+            + (f" (got {', '.join('--' + flags[c] for c in chosen)})" if chosen else ""))
     return chosen[0]
 
 
@@ -169,6 +182,10 @@ def run(args) -> int:
     # caller such as a test suite is left in float32)
     if mode == "voxels":
         return run_voxels(args)
+    if mode == "recording":
+        from ematch_jax.cli.predict_recording import run_recording
+
+        return int(run_recording(args) or 0)
     from ematch_jax.cli import predict_dsec
 
     if mode == "dsec":

@@ -156,6 +156,12 @@ def run_dsec(args) -> int:
                     record[k] = int(_scalar(item[k]))
             if all_preds:
                 arrays["preds"] = np.asarray(res["preds"])[:, 0].astype(np.float32)
+            if args.task == "flow":  # a quality score without ground truth (test split, own data)
+                from ematch_jax.eval.warp_score import json_score, sample_flow_warp_score
+
+                score = sample_flow_warp_score(dataset, i, pred)
+                arrays["flow_warp_score"] = np.float64(score)
+                record["flow_warp_score"] = json_score(score)
             _write_npz(out_dir / seq / f"{name}.npz", **arrays)
             if pictures:
                 gt = item.get(args.task)
@@ -169,9 +175,15 @@ def run_dsec(args) -> int:
     finally:
         bar.close()
     for seq, records in written.items():
-        _write_json(out_dir / seq / "predictions.json",
-                    {"checkpoint": str(Path(args.checkpoint).resolve()), "data": str(root.resolve()),
-                     "split": args.split, "sequence": seq, "task": args.task, "samples": records})
+        doc = {"checkpoint": str(Path(args.checkpoint).resolve()), "checkpoint_parameters": predictor.fingerprint(),
+               "data": str(root.resolve()), "split": args.split, "sequence": seq, "task": args.task,
+               "samples": records}
+        if args.task == "flow":
+            from ematch_jax.eval.warp_score import DEFINITION, summarize_scores
+
+            doc["flow_warp_score"] = {**summarize_scores([r["flow_warp_score"] for r in records]),
+                                      "definition": DEFINITION}
+        _write_json(out_dir / seq / "predictions.json", doc)
     n = sum(len(r) for r in written.values())
     print(f"predict: {n} sample(s) of {len(written)} sequence(s) -> {out_dir} in {time.perf_counter() - t_start:.1f} s")
     return 0
