@@ -64,7 +64,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    "whole multiple of it)")
     g.add_argument("--sensor-size", metavar="WxH", help="sensor size for files without one in their header (CSV, "
                    ".npz); default: from the header, else the largest coordinates + 1")
-    g.add_argument("--no-video", action="store_true", help="no flow.mp4 / flow.gif")
+    g.add_argument("--recording-right", metavar="FILE", help="disparity: the right camera's recording of a stereo rig")
+    g.add_argument("--calibration", metavar="YAML", help="disparity: the rig's DSEC cam_to_cam.yaml or OpenCV stereo "
+                   "YAML (K1, D1, K2, D2, R1, R2, P1, P2, image_size); events are rectified with it")
+    g.add_argument("--no-video", action="store_true", help="no <task>.mp4 / <task>.gif")
     g.add_argument("--no-reuse", action="store_true", help=argparse.SUPPRESS)  # the whole network per pair (benchmarks)
 
 

@@ -1,5 +1,8 @@
 """``ematch-jax predict --recording REC --task flow [--dt 100ms] [--every 100ms] [--t0 US --t1 US] --out DIR``:
-flow across a whole recording of your own camera (any format :mod:`ematch_jax.data.recordings` reads).
+flow across a whole recording of your own camera (any format :mod:`ematch_jax.data.recordings` reads); with
+``--task disparity --recording LEFT --recording-right RIGHT --calibration CAL`` the disparity of a stereo rig,
+its events rectified by the maps of DSEC's ``cam_to_cam.yaml`` or an OpenCV stereo YAML
+(:mod:`ematch_jax.data.calibration`), one disparity per window (``disparity.h5`` with ``t_us``, no score).
 
 Writes into ``DIR``:
 
@@ -40,37 +43,41 @@ def parse_duration_us(text: str, name: str) -> int:
     return int(value)
 
 
-def frame_picture(voxels: np.ndarray, flow: np.ndarray, max_radius: float) -> np.ndarray:
-    """``(H, 2W + gap, 3)`` uint8: the events (red ON / blue OFF on white) beside the flow colours, wheel key
-    in the flow's top-left corner."""
-    from ematch_jax.eval.viz import flow_to_rgb, flow_wheel_key, voxels_to_rgb
+def frame_picture(voxels: np.ndarray, pred: np.ndarray, scale: float) -> np.ndarray:
+    """``(H, 2W + gap, 3)`` uint8: the events (red ON / blue OFF on white) beside the prediction: flow
+    ``(H, W, 2)`` in the colour wheel (``scale`` px at full saturation, the wheel as a key in its top-left
+    corner) or disparity ``(H, W)`` in the colour map (0 to ``scale`` px)."""
+    from ematch_jax.eval.viz import disparity_to_rgb, flow_to_rgb, flow_wheel_key, voxels_to_rgb
 
-    h, w = flow.shape[:2]
+    h = pred.shape[0]
     ev = voxels_to_rgb(voxels)
-    fl = flow_to_rgb(flow, max_radius=max_radius)
-    k = max(15, min(h, w) // 5) | 1
-    fl[2:2 + k, 2:2 + k] = flow_wheel_key(k)
+    if pred.ndim == 3:
+        right = flow_to_rgb(pred, max_radius=scale)
+        k = max(15, min(pred.shape[:2]) // 5) | 1
+        right[2:2 + k, 2:2 + k] = flow_wheel_key(k)
+    else:
+        right = disparity_to_rgb(pred, vmax=scale)
     gap = np.full((h, 4, 3), 255, np.uint8)
-    return np.concatenate([ev, gap, fl], axis=1)
+    return np.concatenate([ev, gap, right], axis=1)
 
 
 class _Video:
     """MP4 through imageio's ffmpeg plugin when it is there, else an animated GIF through Pillow."""
 
-    def __init__(self, out_dir: Path, fps: float, num_frames: int):
+    def __init__(self, out_dir: Path, fps: float, num_frames: int, name: str = "flow"):
         self.fps = fps
         self.writer = None
         try:
             import imageio.v2 as iio
             import imageio_ffmpeg  # noqa: F401  (the plugin's bundled ffmpeg)
 
-            self.path = out_dir / "flow.mp4"
-            self.tmp = out_dir / f".flow.tmp-{id(self)}.mp4"
+            self.path = out_dir / f"{name}.mp4"
+            self.tmp = out_dir / f".{name}.tmp-{id(self)}.mp4"
             self.writer = iio.get_writer(self.tmp, fps=fps, codec="libx264", macro_block_size=2,
                                          ffmpeg_log_level="error")
         except ImportError:
-            self.path = out_dir / "flow.gif"
-            self.tmp = out_dir / f".flow.tmp-{id(self)}.gif"
+            self.path = out_dir / f"{name}.gif"
+            self.tmp = out_dir / f".{name}.tmp-{id(self)}.gif"
             self.keep_every = max(1, -(-num_frames // GIF_MAX_FRAMES))
             self.frames: list = []
             self.count = 0
@@ -100,35 +107,119 @@ class _Video:
         return self.path
 
 
+class _Outputs:
+    """What a recording run writes: ``<task>.h5`` (filled as it goes, renamed into place when complete),
+    ``frames/``, the video and ``summary.json`` (see the module docstring)."""
+
+    def __init__(self, out_dir: Path, task: str, n: int, h: int, w: int, *, attrs: dict, pictures: bool,
+                 video_fps: float | None, progress: bool):
+        import h5py
+
+        from ematch_jax.io.files import temporary_beside
+
+        self.out_dir, self.task, self.n, self.pictures = out_dir, task, n, pictures
+        out_dir.mkdir(parents=True, exist_ok=True)
+        self.path = out_dir / f"{task}.h5"
+        self.tmp = temporary_beside(self.path)
+        self.file = h5py.File(self.tmp, "w")
+        shape = (n, h, w, 2) if task == "flow" else (n, h, w)
+        self.pred = self.file.create_dataset(task, shape, np.float32, chunks=(1,) + shape[1:])
+        self.times = {k: self.file.create_dataset(k, (n,), np.int64) for k in
+                      (("t_from_us", "t_to_us") if task == "flow" else ("t_us",))}
+        self.score = self.file.create_dataset("flow_warp_score", (n,), np.float64) if task == "flow" else None
+        self.file.attrs.update(attrs)
+        self.video = _Video(out_dir, fps=video_fps, num_frames=n, name=task) if video_fps else None
+        self.scores: list = []
+        self.scale = 1.0
+        self.bar = None
+        if progress:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=n, desc=f"{task} [compiling]", unit="frame")
+        self.start = time.perf_counter()
+        self.first = None
+
+    def add(self, k: int, times: dict, pred: np.ndarray, voxels: np.ndarray, score: float | None = None) -> None:
+        from ematch_jax.eval.viz import disparity_range, flow_max_radius, save_rgb
+
+        if self.first is None:
+            self.first = time.perf_counter()
+            if self.bar is not None:
+                self.bar.set_description(self.task)
+        self.pred[k] = pred
+        for key, t in times.items():
+            self.times[key][k] = t
+        if self.score is not None:
+            self.score[k] = score
+            self.scores.append(score)
+        # colour scale: the running maximum, so colours mean the same px in every frame
+        if self.task == "flow":
+            self.scale = max(self.scale, flow_max_radius(pred))
+        else:
+            self.scale = max(self.scale, disparity_range((pred, None))[1])
+        if self.pictures or self.video is not None:
+            pic = frame_picture(voxels, pred, self.scale)
+            if self.pictures:
+                save_rgb(self.out_dir / "frames" / f"{k:06d}.png", pic)
+            if self.video is not None:
+                self.video.add(pic)
+        if self.bar is not None:
+            self.bar.update(1)
+
+    def finish(self) -> dict:
+        import os
+
+        self.file.close()
+        os.replace(self.tmp, self.path)
+        video = self.video.close() if self.video is not None else None
+        return {self.task: str(self.path), "video": str(video) if video else None,
+                "frames": str(self.out_dir / "frames") if self.pictures else None}
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+        if self.file.id.valid:
+            self.file.close()
+        self.tmp.unlink(missing_ok=True)
+
+    def timing(self) -> dict:
+        seconds = time.perf_counter() - self.start
+        steady = time.perf_counter() - self.first if self.first is not None else seconds
+        return {"seconds": round(seconds, 3),
+                "frames_per_second_after_compile": round(max(self.n - 1, 1) / max(steady, 1e-9), 3)}
+
+
+def _sensor_size(args):
+    if not args.sensor_size:
+        return None
+    m = re.fullmatch(r"\s*(\d+)\s*[xX]\s*(\d+)\s*", args.sensor_size)
+    if not m:
+        raise UserFacingError(f"--sensor-size {args.sensor_size!r}: expected WIDTHxHEIGHT, e.g. 346x260")
+    return int(m.group(1)), int(m.group(2))
+
+
 def run_recording(args) -> int:
-    import os
+    """``predict --recording``: flow (or, with ``--recording-right`` and ``--calibration``, disparity)."""
+    out_dir = Path(args.out)
+    if out_dir.suffix:
+        raise UserFacingError(f"--out {out_dir}: with --recording, --out is a folder ({args.task}.h5, frames/, video)")
+    if args.task == "disparity" or args.recording_right or args.calibration:
+        return run_stereo(args, out_dir)
+    return run_flow(args, out_dir)
 
-    import h5py
 
+def run_flow(args, out_dir: Path) -> int:
     from ematch_jax.cli.options import ops_from_args
     from ematch_jax.data.dsec import voxelize_events
     from ematch_jax.data.recordings import open_recording
     from ematch_jax.eval.predictor import Predictor
     from ematch_jax.eval.stream import StreamPredictor, WindowGrid
-    from ematch_jax.eval.viz import flow_max_radius, save_rgb
     from ematch_jax.eval.warp_score import DEFINITION, flow_warp_score, json_score, summarize_scores
-    from ematch_jax.io.files import temporary_beside, write_json_atomic
+    from ematch_jax.io.files import write_json_atomic
 
-    if args.task != "flow":
-        raise UserFacingError("--recording predicts flow (--task flow); disparity needs the two cameras of a "
-                              "stereo rig in DSEC's layout (--data or --events-h5 with --events-h5-right)")
-    out_dir = Path(args.out)
-    if out_dir.suffix:
-        raise UserFacingError(f"--out {out_dir}: with --recording, --out is a folder (flow.h5, frames/, video)")
     dt = parse_duration_us(args.dt, "--dt")
     every = parse_duration_us(args.every, "--every") if args.every else dt
-    sensor = None
-    if args.sensor_size:
-        m = re.fullmatch(r"\s*(\d+)\s*[xX]\s*(\d+)\s*", args.sensor_size)
-        if not m:
-            raise UserFacingError(f"--sensor-size {args.sensor_size!r}: expected WIDTHxHEIGHT, e.g. 346x260")
-        sensor = (int(m.group(1)), int(m.group(2)))
-    rec = open_recording(args.recording, sensor_size=sensor)
+    rec = open_recording(args.recording, sensor_size=_sensor_size(args))
     with rec:
         t0 = rec.t_start_us if args.t0 is None else int(args.t0)
         t1 = rec.t_end_us if args.t1 is None else int(args.t1)
@@ -142,70 +233,115 @@ def run_recording(args) -> int:
 
         def windows():
             for j in range(grid.num_windows):
-                a, b = grid.window(j)
-                events = rec.events_between(a, b)
+                events = rec.events_between(*grid.window(j))
                 yield events, voxelize_events(events, bins=bins, height=h, width=w)
 
-        out_dir.mkdir(parents=True, exist_ok=True)
-        h5_path = out_dir / "flow.h5"
-        h5_tmp = temporary_beside(h5_path)
         n = grid.num_pairs
-        video = None if args.no_video else _Video(out_dir, fps=1e6 / every, num_frames=n)
-        bar = None
-        if not args.no_progress:
-            from tqdm import tqdm
-
-            bar = tqdm(total=n, desc="flow [compiling]", unit="frame")
-        scores, radius = [], 1.0
-        start = time.perf_counter()
-        first = None
+        outputs = _Outputs(out_dir, "flow", n, h, w, pictures=not args.no_pictures,
+                           video_fps=None if args.no_video else 1e6 / every, progress=not args.no_progress,
+                           attrs={"recording": str(args.recording), "checkpoint": str(args.checkpoint),
+                                  "dt_us": dt, "every_us": every, "score": DEFINITION})
         try:
-            with h5py.File(h5_tmp, "w") as f:
-                dflow = f.create_dataset("flow", (n, h, w, 2), np.float32, chunks=(1, h, w, 2))
-                dfrom = f.create_dataset("t_from_us", (n,), np.int64)
-                dto = f.create_dataset("t_to_us", (n,), np.int64)
-                dscore = f.create_dataset("flow_warp_score", (n,), np.float64)
-                f.attrs.update({"recording": str(args.recording), "checkpoint": str(args.checkpoint),
-                                "dt_us": dt, "every_us": every, "score": DEFINITION})
-                for k, frame in enumerate(stream.run(grid, windows())):
-                    if first is None:
-                        first = time.perf_counter()
-                        if bar is not None:
-                            bar.set_description("flow")
-                    s = flow_warp_score(frame.events, frame.flow, t_ref_us=frame.t_from_us, flow_dt_us=dt)
-                    dflow[k], dfrom[k], dto[k], dscore[k] = frame.flow, frame.t_from_us, frame.t_to_us, s
-                    scores.append(s)
-                    radius = max(radius, flow_max_radius(frame.flow))
-                    if not args.no_pictures or video is not None:
-                        pic = frame_picture(frame.voxels, frame.flow, radius)
-                        if not args.no_pictures:
-                            save_rgb(out_dir / "frames" / f"{k:06d}.png", pic)
-                        if video is not None:
-                            video.add(pic)
-                    if bar is not None:
-                        bar.update(1)
-            os.replace(h5_tmp, h5_path)
+            for k, frame in enumerate(stream.run(grid, windows())):
+                s = flow_warp_score(frame.events, frame.flow, t_ref_us=frame.t_from_us, flow_dt_us=dt)
+                outputs.add(k, {"t_from_us": frame.t_from_us, "t_to_us": frame.t_to_us}, frame.flow, frame.voxels, s)
+            written = outputs.finish()
         finally:
-            if bar is not None:
-                bar.close()
-            h5_tmp.unlink(missing_ok=True)
-        video_path = video.close() if video is not None else None
-    seconds = time.perf_counter() - start
-    steady = time.perf_counter() - first if first is not None else seconds
+            outputs.close()
     summary = {
         "recording": str(args.recording), "format": rec.format, "sensor_size": [w, h],
-        "t0_us": t0, "t1_us": t1, "dt_us": dt, "every_us": every, "frames": n,
-        "seconds": round(seconds, 3), "frames_per_second_after_compile": round(max(n - 1, 1) / max(steady, 1e-9), 3),
+        "t0_us": t0, "t1_us": t1, "dt_us": dt, "every_us": every, "frames": n, **outputs.timing(),
         "feature_reuse": stream.reuse, "batch": stream.batch,
-        "flow_warp_score": {**summarize_scores([json_score(s) for s in scores]), "definition": DEFINITION},
+        "flow_warp_score": {**summarize_scores([json_score(s) for s in outputs.scores]), "definition": DEFINITION},
         "checkpoint": str(args.checkpoint), "checkpoint_parameters": predictor.fingerprint(),
-        "ops": predictor.model.ops.describe(),
-        "outputs": {"flow": str(h5_path), "video": str(video_path) if video_path else None,
-                    "frames": None if args.no_pictures else str(out_dir / "frames")},
+        "ops": predictor.model.ops.describe(), "outputs": written,
     }
     write_json_atomic(out_dir / "summary.json", summary)
-    fws = summary["flow_warp_score"]
-    print(f"predict: {n} flows of {w}x{h} from {args.recording} -> {out_dir} in {seconds:.1f} s "
+    fws = summary["flow_warp_score"]["mean"]
+    print(f"predict: {n} flows of {w}x{h} from {args.recording} -> {out_dir} in {summary['seconds']:.1f} s "
           f"({summary['frames_per_second_after_compile']} frames/s after compiling); flow-warp score mean "
-          f"{fws['mean'] if fws['mean'] is None else round(fws['mean'], 3)}")
+          f"{fws if fws is None else round(fws, 3)}")
+    return 0
+
+
+def _rectified(events: dict, rmap: np.ndarray, rect_size: tuple[int, int], where: str) -> dict:
+    """Raw events -> rectified ones inside the ``rect_size`` ``(W, H)`` frame (DSEC's map convention)."""
+    from ematch_jax.data.events_h5 import rectify_events
+
+    xr, yr, _ = rectify_events(events["x"], events["y"], rmap, where=where)
+    w, h = rect_size
+    keep = (xr >= 0) & (xr < w) & (yr >= 0) & (yr < h)
+    return {"x": xr[keep], "y": yr[keep], "t": events["t"][keep], "p": events["p"][keep]}
+
+
+def run_stereo(args, out_dir: Path) -> int:
+    """Disparity of a stereo rig: ``--recording`` (left) and ``--recording-right``, rectified with the maps of
+    ``--calibration``; one disparity per window ``[s, s + dt)``, ``s = t0, t0 + every, ...``."""
+    from ematch_jax.cli.options import ops_from_args
+    from ematch_jax.data.calibration import read_stereo_calibration, rectify_map
+    from ematch_jax.data.dsec import voxelize_events
+    from ematch_jax.data.recordings import open_recording
+    from ematch_jax.eval.predictor import Predictor
+    from ematch_jax.io.files import write_json_atomic
+
+    if args.task != "disparity" or not (args.recording_right and args.calibration):
+        raise UserFacingError("disparity from recordings needs --task disparity, --recording (left camera), "
+                              "--recording-right and --calibration (DSEC cam_to_cam.yaml or OpenCV stereo YAML)")
+    dt = parse_duration_us(args.dt, "--dt")
+    every = parse_duration_us(args.every, "--every") if args.every else dt
+    cal = read_stereo_calibration(args.calibration)
+    maps = {"left": rectify_map(cal.left), "right": rectify_map(cal.right)}
+    if cal.left.rect_size != cal.right.rect_size:
+        raise UserFacingError(f"{args.calibration}: the rectified frames differ in size ({cal.left.rect_size} and "
+                              f"{cal.right.rect_size})")
+    w, h = cal.left.rect_size
+    recs = {"left": open_recording(args.recording, sensor_size=cal.left.size),
+            "right": open_recording(args.recording_right, sensor_size=cal.right.size)}
+    try:
+        for side, rec in recs.items():
+            want = getattr(cal, side).size
+            if tuple(rec.sensor_size) != tuple(want):
+                raise UserFacingError(f"{rec.path}: sensor {rec.sensor_size[0]}x{rec.sensor_size[1]}, but the "
+                                      f"calibration's {side} camera is {want[0]}x{want[1]}")
+        t0 = max(r.t_start_us for r in recs.values()) if args.t0 is None else int(args.t0)
+        t1 = min(r.t_end_us for r in recs.values()) if args.t1 is None else int(args.t1)
+        n = max(0, (t1 - t0 - dt) // every + 1)
+        if n < 1:
+            raise UserFacingError(f"{args.recording}: the two recordings share no {dt} us window in [{t0}, {t1}) us")
+        predictor = Predictor.from_checkpoint(args.checkpoint, x64=args.x64, ops=ops_from_args(args))
+        if "disparity" not in predictor.tasks:
+            raise UserFacingError(f"{args.checkpoint}: this model has no disparity head")
+        bins, batch = int(predictor.cfg.bins), args.batch_size or 4
+        outputs = _Outputs(out_dir, "disparity", n, h, w, pictures=not args.no_pictures,
+                           video_fps=None if args.no_video else 1e6 / every, progress=not args.no_progress,
+                           attrs={"recording": str(args.recording), "recording_right": str(args.recording_right),
+                                  "calibration": str(args.calibration), "checkpoint": str(args.checkpoint),
+                                  "dt_us": dt, "every_us": every})
+        try:
+            for first in range(0, n, batch):
+                js = list(range(first, min(first + batch, n)))
+                vox = {side: [] for side in recs}
+                for j in js:
+                    s = t0 + j * every
+                    for side, rec in recs.items():
+                        ev = _rectified(rec.events_between(s, s + dt), maps[side], (w, h), str(rec.path))
+                        vox[side].append(voxelize_events(ev, bins=bins, height=h, width=w))
+                pad = [vox[side] + [vox[side][-1]] * (batch - len(js)) for side in ("left", "right")]
+                disp = predictor(np.stack(pad[0]), np.stack(pad[1]), task="disparity")["disparity"]
+                for i, j in enumerate(js):
+                    outputs.add(j, {"t_us": t0 + j * every + dt}, disp[i], vox["left"][i])
+            written = outputs.finish()
+        finally:
+            outputs.close()
+    finally:
+        for rec in recs.values():
+            rec.close()
+    summary = {"recording": str(args.recording), "recording_right": str(args.recording_right),
+               "calibration": str(args.calibration), "rectified_size": [w, h], "t0_us": t0, "t1_us": t1,
+               "dt_us": dt, "every_us": every, "frames": n, **outputs.timing(), "batch": batch,
+               "checkpoint": str(args.checkpoint), "checkpoint_parameters": predictor.fingerprint(),
+               "ops": predictor.model.ops.describe(), "outputs": written}
+    write_json_atomic(out_dir / "summary.json", summary)
+    print(f"predict: {n} disparities of {w}x{h} from {args.recording} + {args.recording_right} -> {out_dir} in "
+          f"{summary['seconds']:.1f} s")
     return 0
