@@ -106,13 +106,20 @@ def need_native_kernels(options=None):
     pytest.skip(reason)
 
 
-def need_cv2():
-    """``cv2`` (OpenCV, in the test extra), or skip saying how to install it; under ``CI=true`` fail instead."""
+def need_package(module: str, label: str):
+    """The imported ``module`` (a package of the test extra), or skip saying how to install it; under
+    ``CI=true`` fail instead."""
+    import importlib
+
     try:
-        import cv2
+        return importlib.import_module(module)
     except ImportError as e:
-        reason = f"needs OpenCV (pip install -e '.[test]'): {e}"
+        reason = f"needs {label} (pip install -e '.[test]'): {e}"
         if os.environ.get("CI", "").lower() == "true":
             pytest.fail(reason)
         pytest.skip(reason)
-    return cv2
+
+
+def need_cv2():
+    """``cv2`` (OpenCV), as :func:`need_package`."""
+    return need_package("cv2", "OpenCV")

@@ -18,6 +18,7 @@ import pytest
 
 from ematch_jax.data import recordings
 from ematch_jax.data.recordings import open_recording
+from conftest import need_package
 from ematch_jax.errors import DataError
 
 W, H = 640, 480
@@ -25,15 +26,8 @@ T0 = 1_234_567          # absolute start time (us): not a multiple of any EVT ti
 
 
 def need_faery():
-    """faery (the ``recordings`` / ``test`` extras), or skip; under ``CI=true`` fail instead."""
-    try:
-        import faery
-    except ImportError as e:
-        reason = f"needs faery (pip install -e '.[test]'): {e}"
-        if os.environ.get("CI", "").lower() == "true":
-            pytest.fail(reason)
-        pytest.skip(reason)
-    return faery
+    """faery (the ``recordings`` / ``test`` extras), as ``conftest.need_package``."""
+    return need_package("faery", "faery")
 
 
 def random_events(n=3000, seed=0, t0=T0, w=W, h=H):

@@ -85,8 +85,10 @@ def test_predict_recording_cli(tiny_model_dir, cached_predictors, tmp_path, caps
 def test_rectify_map_inverts_the_camera_model():
     """The map of a distorted, rotated camera sends each raw pixel to the rectified point that the forward
     model (rotate back, radtan distortion, raw K) brings back onto that pixel."""
+    from conftest import need_cv2
     from ematch_jax.data.calibration import CameraCalibration, rectify_map
 
+    need_cv2()
     K = np.array([[300, 0, 170], [0, 305, 130], [0, 0, 1.0]])
     k1, k2, p1, p2 = d = np.array([-0.2, 0.05, 0.001, -0.002])
     a = 0.03
@@ -109,10 +111,12 @@ def test_stereo_rig_disparity(tiny_model_dir, cached_predictors, tmp_path, capsy
     disparities are the network's on the DSEC reader's voxels of the same windows."""
     import h5py
 
+    from conftest import need_cv2
     from ematch_jax.data.dsec import DSECDisparity
     from ematch_jax.data.synth import write_dataset
     from ematch_jax.eval.predictor import Predictor
 
+    need_cv2()
     root = tmp_path / "rig"
     info = write_dataset(root, sequences=1, seed=3, height=64, width=96, duration_s=0.45, test_sequences=0,
                          distortion=0.0)

@@ -9,7 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["check_writable", "jsonable", "os_error_line", "temporary_beside", "tree_fingerprint", "write_json_atomic"]
+__all__ = ["check_writable", "jsonable", "os_error_line", "shape_mismatch", "temporary_beside", "tree_fingerprint",
+           "write_json_atomic"]
 
 #: errors of writing that a user fixes outside the program (a full disk, a read-only or foreign folder)
 WRITE_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPERM}
@@ -111,3 +112,23 @@ def os_error_line(e: BaseException) -> str | None:
             return f"{where}: {(e.strerror or os.strerror(e.errno)).lower()}"
         e = e.__cause__ or e.__context__
     return None
+
+
+def shape_mismatch(expected: dict, got: dict, *, limit: int = 6) -> str | None:
+    """How two ``name -> shape`` maps differ (``"2 missing (a, b); 1 unexpected (c); mis-shaped: d (3,) vs (4,)"``),
+    or None when they agree; a ``None`` shape in ``got`` is unknown and not compared."""
+    def few(names):
+        return ", ".join(names[:limit]) + (", ..." if len(names) > limit else "")
+
+    missing = sorted(set(expected) - set(got))
+    extra = sorted(set(got) - set(expected))
+    reshaped = sorted(k for k in set(expected) & set(got)
+                      if got[k] is not None and tuple(got[k]) != tuple(expected[k]))
+    parts = []
+    if missing:
+        parts.append(f"{len(missing)} missing ({few(missing)})")
+    if extra:
+        parts.append(f"{len(extra)} unexpected ({few(extra)})")
+    if reshaped:
+        parts.append("mis-shaped: " + ", ".join(f"{k} {tuple(got[k])} vs {tuple(expected[k])}" for k in reshaped[:limit]))
+    return "; ".join(parts) or None

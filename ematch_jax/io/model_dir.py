@@ -324,20 +324,11 @@ def load_params(directory) -> dict:
 
 
 def _mismatch_message(where, expected: dict, got: dict) -> str | None:
-    missing = sorted(set(expected) - set(got))
-    extra = sorted(set(got) - set(expected))
-    shapes = sorted(k for k in set(expected) & set(got) if tuple(np.shape(got[k])) != tuple(expected[k].shape))
-    if not (missing or extra or shapes):
-        return None
-    parts = []
-    if missing:
-        parts.append(f"{len(missing)} missing ({', '.join(missing[:6])}{', ...' if len(missing) > 6 else ''})")
-    if extra:
-        parts.append(f"{len(extra)} unexpected ({', '.join(extra[:6])}{', ...' if len(extra) > 6 else ''})")
-    if shapes:
-        parts.append("mis-shaped: " + ", ".join(
-            f"{k} {tuple(np.shape(got[k]))} vs {tuple(expected[k].shape)}" for k in shapes[:6]))
-    return f"{where}: parameters do not match its config: " + "; ".join(parts)
+    from ematch_jax.io.files import shape_mismatch
+
+    diff = shape_mismatch({k: tuple(v.shape) for k, v in expected.items()},
+                          {k: tuple(np.shape(v)) for k, v in got.items()})
+    return None if diff is None else f"{where}: parameters do not match its config: {diff}"
 
 
 def build_model(cfg, params: dict, *, where: str = "parameters", dtype=None, ops=None):

@@ -137,6 +137,7 @@ def _tree_mismatch(step_dir: Path, template) -> str | None:
 
     import orbax.checkpoint as ocp
 
+    from ematch_jax.io.files import shape_mismatch
     from ematch_jax.io.model_dir import settled_async_loops
 
     doc = json.loads((step_dir / "state" / "_METADATA").read_text())
@@ -144,10 +145,8 @@ def _tree_mismatch(step_dir: Path, template) -> str | None:
               for entry in doc["tree_metadata"].values()
               if entry.get("value_metadata", {}).get("value_type") not in (None, "None")}
     wanted = {_leaf_name(p): _shape(v) for p, v in jax.tree_util.tree_flatten_with_path(template)[0]}
-    missing = sorted(set(wanted) - stored)
-    extra = sorted(stored - set(wanted))
     shapes: dict[str, tuple] = {}
-    if not (missing or extra):
+    if stored == set(wanted):  # same names: compare the shapes where the arrays' metadata tell them
         try:
             with settled_async_loops(), ocp.StandardCheckpointer() as ckptr:
                 meta = ckptr.metadata(step_dir / "state")
@@ -157,21 +156,8 @@ def _tree_mismatch(step_dir: Path, template) -> str | None:
         if tree is not None:
             shapes = {_leaf_name(p): tuple(v.shape) for p, v in jax.tree_util.tree_flatten_with_path(tree)[0]
                       if getattr(v, "shape", None) is not None}
-    reshaped = sorted(k for k in set(wanted) & set(shapes) if wanted[k] != shapes[k])
-    if not (missing or extra or reshaped):
-        return None
 
-    def few(names):
-        return ", ".join(names[:4]) + (", ..." if len(names) > 4 else "")
-
-    parts = []
-    if missing:
-        parts.append(f"{len(missing)} array(s) not in the checkpoint ({few(missing)})")
-    if extra:
-        parts.append(f"{len(extra)} not in the model ({few(extra)})")
-    if reshaped:
-        parts.append("other shapes: " + ", ".join(f"{k} {shapes[k]} vs {wanted[k]}" for k in reshaped[:4]))
-    return "; ".join(parts)
+    return shape_mismatch(wanted, {name: shapes.get(name) for name in stored}, limit=4)
 
 
 def _shape(x) -> tuple:
