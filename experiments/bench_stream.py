@@ -5,7 +5,8 @@ The recording is synthetic: ``--seconds`` of a textured pattern translating and 
 ``--width`` x ``--height`` sensor (about 1M events per second), written as ``.npz`` and read back through
 ``ematch_jax.data.recordings`` exactly as ``predict --recording`` reads a camera's file. Both ways run the same
 ``StreamPredictor`` (``reuse=True`` / ``False``) on the same windows after one warm-up pass each (compiling);
-each round streams the whole recording once per way, alternating which goes first. Reading and voxelising
+each round streams the whole recording once per way, alternating which goes first; the frame rates are of
+each way's best round (on a shared machine the least disturbed; the medians are printed too). Reading and voxelising
 the windows is timed apart (``read_and_voxel_seconds_per_pass``) and left out of the frame rates, which
 measure the network.
 
@@ -121,13 +122,15 @@ def main(argv=None) -> int:
                 voxel_seconds.append(spent[0])
     diff = max(float(np.abs(a - b).max()) for a, b in zip(kept["reuse"], kept["recompute"]))
     frames = grid.num_pairs
-    fps = {k: round(frames / statistics.median(v), 3) for k, v in times.items()}
+    fps = {k: round(frames / min(v), 3) for k, v in times.items()}  # best round: the least disturbed
+    fps_median = {k: round(frames / statistics.median(v), 3) for k, v in times.items()}
     doc = {
         "benchmark": "bench_stream", "model": args.model, "ops": predictor.model.ops.name,
         "sensor": f"{args.width}x{args.height}", "seconds_of_recording": args.seconds, "events": n_events,
         "dt_ms": args.dt_ms, "every_ms": args.every_ms, "batch": args.batch, "frames": frames,
         "rounds": args.rounds, "seconds": {k: [round(x, 3) for x in v] for k, v in times.items()},
         "frames_per_second": fps, "speedup_reuse_over_recompute": round(fps["reuse"] / fps["recompute"], 3),
+        "frames_per_second_median": fps_median,
         "max_abs_difference_px": diff, "read_and_voxel_seconds_per_pass": round(statistics.median(voxel_seconds), 3),
         "machine": {"cpu_kernels": _bench.kernels_here()[1], "jax": __import__("jax").__version__},
     }
