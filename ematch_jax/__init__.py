@@ -19,6 +19,7 @@ _LAZY = {
     "flow_metrics": "ematch_jax.eval.metrics",
     "disparity_metrics": "ematch_jax.eval.metrics",
     "evaluate": "ematch_jax.eval.evaluation",
+    "load_exported": "ematch_jax.io.export",
 }
 
 

@@ -326,7 +326,8 @@ def test_timed_between_probes_and_adjacent_ratio():
 
 @pytest.mark.slow
 def test_benchmarks_quick_writes_the_performance_page(tmp_path):
-    """benchmarks.py --quick (tiny model, 64x96, 2 rounds; three of its five rows, for time) in its own process:
+    """benchmarks.py --quick (tiny model, 64x96, 2 rounds; two of its five rows, for time: the inference rows run
+    bench_model's forward, whose quick run is tested above) in its own process:
     one JSON object on stdout with every row timed in both ematch-jax columns (cpu_ops where the kernels run),
     and the page with the machine, the table and the command that wrote it."""
     import json
@@ -334,13 +335,13 @@ def test_benchmarks_quick_writes_the_performance_page(tmp_path):
 
     page = tmp_path / "perf.md"
     proc = subprocess.run([sys.executable, str(EXP / "benchmarks.py"), "--quick", "--out", str(page),
-                           "--rows", "voxels,infer_flow,train_disparity"],
+                           "--rows", "voxels,train_disparity"],
                           capture_output=True, text=True, timeout=1200, cwd=EXP.parent)
     assert proc.returncode == 0, proc.stderr[-4000:]
     doc = json.loads(proc.stdout)
     assert doc["benchmark"] == "performance" and doc["quick"] and doc["rounds"] == 2
     columns = ["xla"] + (["cpu_ops"] if doc["machine"]["native_kernels"] else [])
-    assert set(doc["rows"]) == {"voxels", "infer_flow", "train_disparity"}
+    assert set(doc["rows"]) == {"voxels", "train_disparity"}
     for key, row in doc["rows"].items():
         for col in columns:
             assert len(row[col]["times_s"]) == 2, (key, col)
@@ -350,6 +351,6 @@ def test_benchmarks_quick_writes_the_performance_page(tmp_path):
     assert "python experiments/benchmarks.py --quick --out" in md and doc["machine"]["cpu"] in md
     for row in doc["rows"].values():
         assert f"| {row['label']} |" in md
-    for label in ("voxel grid", "inference 64x96, flow", "train step 64x96, disparity", "`cpu_ops()`", "XLA `Ops()`",
+    for label in ("voxel grid", "train step 64x96, disparity", "`cpu_ops()`", "XLA `Ops()`",
                   "jax / jaxlib"):
         assert label in md, label

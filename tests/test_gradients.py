@@ -92,7 +92,7 @@ def test_whole_model_check_grads_forward_and_reverse():
     trunk), every scale, train mode (every prediction), parameters and both inputs at once, against central
     differences with the release's detach points opened (:func:`_without_detach`)."""
     with jax.enable_x64(True):
-        cfg = get_config("tiny", dtype="float64", precision="highest")
+        cfg = get_config("tiny", dtype="float64", precision="highest", num_blocks=1)  # one block: all its parts
         graphdef, params = _split64(cfg)
         # off the kinks: zero-initialised biases and LayerNorm offsets put ReLUs exactly at 0 on structurally
         # zero features (padding), where central differences average the two slopes
@@ -113,7 +113,7 @@ def test_whole_model_check_grads_forward_and_reverse():
 def test_forward_mode_float32_default_ops():
     """``jax.jvp`` of the float32 tiny model on a CPU with the default ``Ops()`` (custom VJPs only come with
     ``cpu_ops``): the tangent equals the float64 model's to float32 rounding."""
-    cfg = get_config("tiny", tasks=("flow",), multi_scale=False, precision="highest")
+    cfg = get_config("tiny", tasks=("flow",), multi_scale=False, precision="highest", num_blocks=1)
     model = EMatch(cfg, rngs=nnx.Rngs(0))
     v0, v1 = _inputs(dtype=np.float32)
     dv = jnp.asarray(np.random.default_rng(5).normal(size=v0.shape).astype(np.float32))
@@ -214,7 +214,7 @@ def test_whole_model_cpu_ops_gradient_equals_float64_xla():
     from ematch_jax.kernels import cpu_ops
     from ematch_jax.train.losses import get_loss, split_loss_output
 
-    cfg = get_config("tiny", precision="highest", tasks=("flow",))
+    cfg = get_config("tiny", precision="highest", tasks=("flow",), num_blocks=1)
     rng = np.random.default_rng(3)
     gts = {"flow": rng.normal(scale=2.0, size=(1, H, W, 2))}
     valid = jnp.asarray(rng.random((1, H, W)) > 0.2)

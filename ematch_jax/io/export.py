@@ -1,0 +1,121 @@
+"""The trained network as a ``jax.export`` artefact: run it without the Python model code.
+
+``export_network(model, cfg, task=..., height=H, width=W, batch=B)`` serialises the jitted eval-mode forward
+of one task for inputs ``(B, H, W, bins)`` float32 of exactly that size (zero-padded inside to the stride and
+cropped back, as :class:`~ematch_jax.eval.predictor.Predictor` does), with the parameters baked in, lowered for
+CPU and CUDA (the plain XLA ``Ops``: native CPU kernels do not travel). :func:`write_exported` writes
+``OUT`` (the serialised bytes) and ``OUT.json`` beside it (the model config and the input contract);
+anyone with ``jax`` and ``numpy`` runs it::
+
+    exp = jax.export.deserialize(open("model.jaxexport", "rb").read())
+    flow = exp.call(v0, v1)          # (B, H, W, 2) float32; disparity (B, H, W)
+
+:func:`load_exported` does that and checks the inputs against the contract.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from ematch_jax.errors import DataError
+
+__all__ = ["export_network", "write_exported", "load_exported", "CONTRACT_VERSION"]
+
+CONTRACT_VERSION = 1
+
+
+def export_network(model, cfg, *, task: str, height: int, width: int, batch: int = 1,
+                   platforms: tuple[str, ...] = ("cpu", "cuda")):
+    """``(jax.export.Exported, contract dict)`` of ``model``'s eval-mode ``task`` forward for ``(batch, height,
+    width, bins)`` float32 pairs; ``model`` is an ``EMatch`` built with the plain ``Ops()``."""
+    import jax
+    import jax.numpy as jnp
+    from flax import nnx
+
+    from ematch_jax.model import Ops
+
+    if task not in cfg.tasks:
+        raise DataError(f"this model has no {task!r} head (its tasks: {', '.join(cfg.tasks)})")
+    if model.ops != Ops():
+        raise ValueError("export needs the model built with the plain XLA Ops() (native CPU kernels do not travel)")
+    if min(batch, height, width) < 1:
+        raise ValueError(f"batch, height and width must be >= 1, got {batch}, {height}, {width}")
+    graphdef, params = nnx.split(model)
+    stride = int(cfg.stride)
+    ph, pw = (-height) % stride, (-width) % stride
+
+    def forward(v0, v1):
+        pad = ((0, 0), (0, ph), (0, pw), (0, 0))
+        out = nnx.merge(graphdef, params)(jnp.pad(v0, pad), jnp.pad(v1, pad), task=task, train=False)
+        return out[:, :height, :width]
+
+    spec = jax.ShapeDtypeStruct((batch, height, width, int(cfg.bins)), jnp.float32)
+    exported = jax.export.export(jax.jit(forward), platforms=tuple(platforms))(spec, spec)
+    out_shape = (batch, height, width, 2) if task == "flow" else (batch, height, width)
+    contract = {
+        "contract_version": CONTRACT_VERSION, "task": task, "platforms": list(platforms),
+        "inputs": {"v0": [batch, height, width, int(cfg.bins)], "v1": [batch, height, width, int(cfg.bins)],
+                   "dtype": "float32", "layout": "NHWC (batch, height, width, voxel bins)",
+                   "meaning": ("v0: reference window voxels, v1: target window (flow)" if task == "flow"
+                               else "v0: left camera voxels, v1: right camera (disparity)")},
+        "output": {"shape": list(out_shape), "dtype": "float32",
+                   "meaning": "flow (u, v) in px" if task == "flow" else "disparity in px (>= 0)"},
+        "model_config": cfg.to_dict(),
+    }
+    return exported, contract
+
+
+def write_exported(path, exported, contract: dict, *, metadata: dict | None = None) -> Path:
+    """Write ``exported.serialize()`` to ``path`` and the contract (and ``metadata``) to ``path + '.json'``,
+    each through a temporary file and a rename."""
+    import os
+
+    from ematch_jax.io.files import temporary_beside, write_json_atomic
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = temporary_beside(path)
+    try:
+        tmp.write_bytes(bytes(exported.serialize()))
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    write_json_atomic(path.with_name(path.name + ".json"), {**contract, **(metadata or {})})
+    return path
+
+
+def load_exported(path):
+    """``fn(v0, v1) -> np.ndarray`` running the artefact ``path`` (written by :func:`write_exported`), inputs
+    checked against its contract (shape and dtype; float arrays are converted to float32)."""
+    import jax
+
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(f"{path}: no such exported network")
+    side = path.with_name(path.name + ".json")
+    try:
+        contract = json.loads(side.read_text())
+    except FileNotFoundError:
+        raise DataError(f"{side}: the contract beside the exported network is missing") from None
+    except ValueError as e:
+        raise DataError(f"{side}: unreadable contract ({e})") from None
+    try:
+        exported = jax.export.deserialize(bytearray(path.read_bytes()))
+    except Exception as e:  # noqa: BLE001 - any decoding failure is a bad file
+        raise DataError(f"{path}: not a jax.export artefact ({type(e).__name__}: {e})") from None
+    want = tuple(contract["inputs"]["v0"])
+
+    def run(v0, v1) -> np.ndarray:
+        arrays = []
+        for name, v in (("v0", v0), ("v1", v1)):
+            v = np.asarray(v)
+            if v.shape != want or v.dtype.kind != "f":
+                raise DataError(f"{path}: {name} must be float {want} ({contract['inputs']['layout']}), "
+                                f"got {v.dtype} {v.shape}")
+            arrays.append(v.astype(np.float32, copy=False))
+        return np.asarray(exported.call(*arrays))
+
+    run.contract = contract
+    return run
