@@ -183,7 +183,8 @@ def test_one_quiet_flag_and_help_for_every_task():
                 with_task.add(name)
                 assert action.help and all(f"'{c}':" in action.help for c in action.choices), (name, action.help)
     assert with_flag == PROGRESS_COMMANDS
-    assert with_task == {"show-voxels", "cache-voxels", "predict", "train", "eval", "submit", "check-submission"}
+    assert with_task == {"show-voxels", "cache-voxels", "predict", "train", "eval", "submit", "check-submission",
+                         "export"}
     parsers = dict(_parsers())
     for name in ("submit", "check-submission"):
         actions = {a.dest: a for a in parsers[name]._actions}

@@ -106,6 +106,15 @@ class _Video:
         os.replace(self.tmp, self.path)
         return self.path
 
+    def discard(self) -> None:
+        """After an error: stop the writer and remove the partial file (an earlier complete video stays)."""
+        if self.writer is not None:
+            try:
+                self.writer.close()
+            except Exception:  # noqa: BLE001 - the run's own error is the one to report
+                pass
+        self.tmp.unlink(missing_ok=True)
+
 
 class _Outputs:
     """What a recording run writes: ``<task>.h5`` (filled as it goes, renamed into place when complete),
@@ -172,15 +181,23 @@ class _Outputs:
         self.file.close()
         os.replace(self.tmp, self.path)
         video = self.video.close() if self.video is not None else None
+        self.video = None
+        if self.pictures:  # an earlier, longer run's frames beyond this run's last
+            for stale in (self.out_dir / "frames").glob("*.png"):
+                if stale.stem.isdigit() and int(stale.stem) >= self.n:
+                    stale.unlink()
         return {self.task: str(self.path), "video": str(video) if video else None,
                 "frames": str(self.out_dir / "frames") if self.pictures else None}
 
     def close(self) -> None:
+        """Release everything; after an error the partial files go (an earlier run's complete ones stay)."""
         if self.bar is not None:
             self.bar.close()
         if self.file.id.valid:
             self.file.close()
         self.tmp.unlink(missing_ok=True)
+        if self.video is not None:
+            self.video.discard()
 
     def timing(self) -> dict:
         seconds = time.perf_counter() - self.start
