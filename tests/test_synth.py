@@ -77,7 +77,8 @@ def test_disparity_matches_the_right_view(scene):
 
 
 def test_ranges_scale_with_resolution():
-    """Flows of a few to ~40 px and disparities ~4-45 px at 640 px width, scaled with the width."""
+    """DSEC's ranges at 640 px width (disparity up to about 90 px, flows of 30 px per 100 ms), scaled with
+    the width, over a few scenes at two resolutions."""
     mags, disps = [], []
     for seed in range(4):
         for width in (160, 320):
@@ -88,8 +89,27 @@ def test_ranges_scale_with_resolution():
             d, okd = sc.disparity(0.5)
             disps.append(d[okd] * 640 / width)
     m, d = np.concatenate(mags), np.concatenate(disps)
-    assert 2 < np.median(m) < 25 and np.percentile(m, 99.9) < 60
-    assert d.min() > 3 and np.percentile(d, 99.9) < 50 and np.median(d) > 5
+    assert 3 < np.median(m) < 20 and 20 < np.percentile(m, 99) and np.percentile(m, 99.9) < 80
+    assert d.min() > 1.5 and np.median(d) > 4 and np.percentile(d, 99) > 40 and d.max() < 120
+
+
+def test_textures_photos_and_the_held_out_set():
+    """Training scenes mix procedural textures with crops of the training photos; the held-out set only
+    ever uses the held-out photos (the two lists are disjoint and every photo loads offline)."""
+    from ematch_jax.data.photos import HELDOUT_PHOTOS, TRAIN_PHOTOS, photo, photo_texture
+    from ematch_jax.data.synth_scene import SceneStatistics
+
+    assert not set(TRAIN_PHOTOS) & set(HELDOUT_PHOTOS) and "motorcycle_left" in HELDOUT_PHOTOS
+    for name in TRAIN_PHOTOS + HELDOUT_PHOTOS:
+        img = photo(name)
+        assert img.ndim == 2 and img.dtype == np.float32 and 0 <= img.min() and img.max() <= 1 and img.std() > 0.02
+    tex = photo_texture(np.random.default_rng(0), 70, 900, HELDOUT_PHOTOS)  # wider than any photo: mirrored
+    assert tex.shape == (70, 900) and 0.03 <= tex.min() and tex.max() <= 1 and tex.std() > 0.05
+    rig = Rig.for_size(48, 64)
+    held = random_scene(np.random.default_rng(1), rig, SceneStatistics(textures="heldout"))
+    assert len(held.textures) == held.num_objects + 1
+    with pytest.raises(ValueError, match="textures must be one of"):
+        random_scene(np.random.default_rng(1), rig, SceneStatistics(textures="nope"))
 
 
 # ------------------------------------------------------------------------------ events
@@ -127,6 +147,39 @@ def test_event_sim_refractory_and_noise():
                                     noise_rate_hz=1000.0)
     assert 8000 < t_noise.size < 12000  # 1000 px * 1 kHz * 10 ms
     assert np.all(np.diff(t_noise) >= 0)
+
+
+def test_event_sim_unequal_thresholds_and_hot_pixels():
+    times = np.arange(0, 10_001, 500, dtype=np.int64)
+
+    def render(t):  # rises by 1.3 in log intensity, then falls to -0.1
+        t = np.asarray(t, np.float64)[:, None]
+        return np.where(t <= 5000, t * (1.3 / 5000), 1.3 - (t - 5000) * (1.4 / 5000)).repeat(2, axis=1)
+
+    pix, t, p = simulate_events(render, times, 2, rng=np.random.default_rng(0), contrast=0.2, contrast_std=0.0,
+                                contrast_off=0.4)
+    assert np.sum(p == 1) == 2 * 6 and np.sum(p == 0) == 2 * 3  # 6 ON crossings of 0.2; from 1.2 down to -0.1, 3 OFF of 0.4
+    flat = lambda t: np.zeros((len(t), 10_000))  # noqa: E731
+    pix, t, p = simulate_events(flat, times, 10_000, rng=np.random.default_rng(1), hot_pixel_fraction=1e-3,
+                                hot_pixel_rate_hz=2000.0)
+    hot, counts = np.unique(pix, return_counts=True)
+    assert hot.size <= 10 and 100 < counts.sum() < 300  # 10 pixels * 2 kHz * 10 ms
+    assert all(np.unique(p[pix == h]).size == 1 for h in hot)  # one polarity each
+
+
+def test_sensor_is_drawn_per_sequence_within_its_ranges():
+    from ematch_jax.data.synth import DSEC_SENSOR
+
+    rig = Rig.for_size(40, 48)
+    a = simulate_sequence(5, 0, "train", rig, duration_s=0.3)
+    b = simulate_sequence(5, 1, "train", rig, duration_s=0.3)
+    assert a.sensor != b.sensor
+    for s in (a.sensor, b.sensor):
+        lo, hi = DSEC_SENSOR.contrast
+        assert lo <= s["contrast"] <= hi and s["contrast_off"] != s["contrast"]
+        assert DSEC_SENSOR.noise_rate_hz[0] <= s["noise_rate_hz"] <= DSEC_SENSOR.noise_rate_hz[1]
+    fixed = DSEC_SENSOR.fixed(contrast=0.25, off_on_ratio=1.0).draw(np.random.default_rng(0))
+    assert fixed["contrast"] == fixed["contrast_off"] == 0.25
 
 
 def test_simulation_is_deterministic():
@@ -242,3 +295,23 @@ def test_cli(tmp_path, capsys):
     (tmp_path / "busy" / "a").write_text("x")
     assert main(["synth", str(tmp_path / "busy"), "--height", "32", "--width", "48"]) == 1
     assert "not empty" in capsys.readouterr().err
+
+
+def test_heldout_benchmark_is_its_own_set_and_is_reused_only_when_it_matches(tmp_path):
+    from ematch_jax.eval.heldout import build_heldout, heldout_matches, heldout_settings
+
+    settings = heldout_settings(sequences=2, height=32, width=48, duration_s=0.3)
+    root = build_heldout(tmp_path / "h", settings, log=lambda m: None)
+    info = json.loads((root / "synth_info.json").read_text())
+    assert info["scenes"] == "heldout" and info["params"]["scene_statistics"]["textures"] == "heldout"
+    assert info["splits"]["val"] == ["heldout_00", "heldout_01"]  # every sequence is evaluated
+    assert heldout_matches(root, settings) and not heldout_matches(root, {**settings, "seed": 1})
+    said = []
+    build_heldout(root, settings, log=said.append)
+    assert "kept" in said[0]
+    # a held-out scene is not a training scene of the same seed and index
+    train = make_scene(0, 0, "train", Rig(**info["rig"]))
+    held = make_scene(0, 0, "train", Rig(**info["rig"]), scenes="heldout")
+    assert not np.array_equal(train.textures[0], held.textures[0])
+    with pytest.raises(ValueError, match="unknown held-out settings"):
+        heldout_settings(size=3)

@@ -17,15 +17,23 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--height", type=int, default=480, help="sensor height (default 480)")
     parser.add_argument("--width", type=int, default=640, help="sensor width (default 640)")
     parser.add_argument("--duration-s", type=float, default=2.0, help="seconds per sequence (default 2)")
-    parser.add_argument("--noise-rate", type=float, default=0.1,
-                        help="background-activity noise events per pixel per second (default 0.1)")
-    parser.add_argument("--refractory-us", type=float, default=100.0,
-                        help="per-pixel refractory period in microseconds (default 100)")
-    parser.add_argument("--contrast", type=float, default=0.2, help="mean log-intensity threshold (default 0.2)")
+    parser.add_argument("--scenes", choices=("train", "heldout"), default="train",
+                        help="train: DSEC-like scenes with procedural and photo textures (default); heldout: the "
+                             "held-out real-structure benchmark (photos no training set uses, all sequences val)")
+    parser.add_argument("--noise-rate", type=float, default=None,
+                        help="fix the background-activity noise (events per pixel per second; "
+                             "default: drawn per sequence, 0.02-0.5)")
+    parser.add_argument("--refractory-us", type=float, default=None,
+                        help="fix the per-pixel refractory period in microseconds (default: drawn, 20-300)")
+    parser.add_argument("--contrast", type=float, default=None,
+                        help="fix the mean ON and OFF log-intensity threshold (default: drawn, 0.15-0.30, "
+                             "ON and OFF unequal)")
     parser.add_argument("--distortion", type=float, default=0.005,
                         help="radial distortion of the raw sensors, undone by rectify_map.h5 (0: identity)")
     parser.add_argument("--render-hz", type=float, default=None,
                         help="internal frame rate of the simulator (default: chosen from the scene's motion)")
+    parser.add_argument("--workers", type=int, default=1,
+                        help="sequences simulated at once, in separate processes (default 1)")
     parser.add_argument("--force", action="store_true",
                         help="write even into a non-empty folder that is not a synthetic dataset")
     add_no_progress_argument(parser)
@@ -41,7 +49,8 @@ def run(args: argparse.Namespace) -> int:
         args.out_dir, sequences=args.sequences, seed=args.seed, height=args.height, width=args.width,
         duration_s=args.duration_s, test_sequences=args.test_sequences, val_sequences=args.val_sequences,
         noise_rate_hz=args.noise_rate, refractory_us=args.refractory_us, contrast=args.contrast,
-        distortion=args.distortion, render_hz=args.render_hz, overwrite=args.force, progress=not args.no_progress,
+        scenes=args.scenes, distortion=args.distortion, render_hz=args.render_hz, overwrite=args.force, progress=not args.no_progress,
+        workers=max(1, args.workers),
     )
     for s in info["sequences"]:
         print(f"{s['split']:5s} {s['name']}: {s['events']['left']} + {s['events']['right']} events, "

@@ -5,8 +5,10 @@ two frames the log intensity is taken as linear in time, and the pixel emits one
 contrast-threshold crossing (``ref + k C_on`` upwards, ``ref - k C_off`` downwards), each at its
 interpolated sub-frame time. Thresholds vary per pixel (Gaussian spread). A refractory period
 drops crossings closer than ``refractory_us`` to the pixel's previous emitted event (the reference
-still advances, as if the pixel had fired). Optional background-activity noise adds uniformly
-random events (Poisson, ``noise_rate_hz`` per pixel), which do not touch the reference.
+still advances, as if the pixel had fired). ON and OFF thresholds may differ (``contrast_off``).
+Optional background-activity noise adds uniformly random events (Poisson, ``noise_rate_hz`` per
+pixel), and hot pixels (a ``hot_pixel_fraction`` of the pixels) fire at ``hot_pixel_rate_hz`` with
+one polarity each; neither touches the reference.
 """
 from __future__ import annotations
 
@@ -25,6 +27,9 @@ def simulate_events(
     contrast_std: float = 0.03,
     refractory_us: float = 0.0,
     noise_rate_hz: float = 0.0,
+    contrast_off: float | None = None,
+    hot_pixel_fraction: float = 0.0,
+    hot_pixel_rate_hz: float = 0.0,
     max_chunk_elems: int = 2_000_000,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Simulate the events of ``num_pixels`` pixels.
@@ -39,7 +44,8 @@ def simulate_events(
         raise ValueError("frame_times_us must be a strictly increasing 1-D array of at least 2 times")
     P = int(num_pixels)
     c_on = np.maximum(rng.normal(contrast, contrast_std, P), 0.25 * contrast).astype(np.float64)
-    c_off = np.maximum(rng.normal(contrast, contrast_std, P), 0.25 * contrast).astype(np.float64)
+    mean_off = contrast if contrast_off is None else float(contrast_off)
+    c_off = np.maximum(rng.normal(mean_off, contrast_std, P), 0.25 * mean_off).astype(np.float64)
     refr = float(refractory_us)
     last = np.full(P, -np.inf)
 
@@ -96,13 +102,23 @@ def simulate_events(
     t = np.concatenate(out_t) if out_t else np.zeros(0, np.int64)
     p = np.concatenate(out_p) if out_p else np.zeros(0, np.uint8)
 
+    span = float(times[-1] - times[0])
+    extra = []
     if noise_rate_hz > 0:
-        span = float(times[-1] - times[0])
         n_noise = int(rng.poisson(noise_rate_hz * P * span * 1e-6))
         if n_noise:
-            pix = np.concatenate([pix, rng.integers(0, P, n_noise)])
-            t = np.concatenate([t, rng.integers(times[0], times[-1], n_noise, endpoint=True)])
-            p = np.concatenate([p, rng.integers(0, 2, n_noise).astype(np.uint8)])
-            order = np.argsort(t, kind="stable")
-            pix, t, p = pix[order], t[order], p[order]
+            extra.append((rng.integers(0, P, n_noise), rng.integers(0, 2, n_noise).astype(np.uint8)))
+    n_hot = int(round(hot_pixel_fraction * P)) if hot_pixel_rate_hz > 0 else 0
+    if n_hot:
+        hot = rng.choice(P, n_hot, replace=False)
+        hot_p = rng.integers(0, 2, n_hot).astype(np.uint8)
+        counts = rng.poisson(hot_pixel_rate_hz * span * 1e-6, n_hot)
+        extra.append((np.repeat(hot, counts), np.repeat(hot_p, counts)))
+    if extra:
+        n = sum(e[0].size for e in extra)
+        pix = np.concatenate([pix] + [e[0] for e in extra])
+        t = np.concatenate([t, rng.integers(times[0], times[-1], n, endpoint=True)])
+        p = np.concatenate([p] + [e[1] for e in extra])
+        order = np.argsort(t, kind="stable")
+        pix, t, p = pix[order], t[order], p[order]
     return pix, t, p

@@ -30,6 +30,7 @@ encoding rounds flow to 1/128 px and disparity to 1/256 px.
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import shutil
@@ -39,14 +40,52 @@ from pathlib import Path
 import numpy as np
 
 from ematch_jax.data.event_sim import simulate_events
-from ematch_jax.data.synth_scene import FrameRenderer, Rig, Scene, random_scene
+from ematch_jax.data.synth_scene import DSEC_STATISTICS, FrameRenderer, Rig, Scene, SceneStatistics, random_scene
 from ematch_jax.errors import DataError
 
-SYNTH_VERSION = 1
+SYNTH_VERSION = 2
 IMAGE_PERIOD_US = 50_000  # DSEC images at 20 Hz
 WINDOW_US = 100_000
 TEST_INDEX_BASE = 10_000  # test sequences draw from a different part of the seed space
+HELDOUT_INDEX_BASE = 20_000  # and the held-out real-structure scenes from another
 CAMERAS = ("left", "right")
+SCENE_SETS = ("train", "heldout")
+
+
+@dataclass(frozen=True)
+class SensorRanges:
+    """The event sensor's imperfections, drawn uniformly per sequence (``(a, a)`` fixes one).
+
+    Defaults span published figures of the sensors in use (DSEC's Prophesee Gen3.1; the v2e
+    simulator's measured DAVIS figures): log-intensity thresholds of 0.15-0.30 with ON and OFF unequal
+    (ratio 0.8-1.25) and a per-pixel spread of 2-4 % contrast; a refractory period of 20-300 us;
+    background activity of 0.02-0.5 events per pixel and second; up to 2 in 10,000 pixels hot, firing
+    50-500 Hz. Randomising them per sequence keeps a model from learning one sensor's signature.
+    """
+
+    contrast: tuple[float, float] = (0.15, 0.30)  # mean ON threshold (log intensity)
+    off_on_ratio: tuple[float, float] = (0.8, 1.25)  # mean OFF threshold / mean ON threshold
+    contrast_std: tuple[float, float] = (0.02, 0.04)  # per-pixel spread of each threshold
+    refractory_us: tuple[float, float] = (20.0, 300.0)
+    noise_rate_hz: tuple[float, float] = (0.02, 0.5)  # background activity per pixel
+    hot_pixel_fraction: tuple[float, float] = (0.0, 2e-4)
+    hot_pixel_rate_hz: tuple[float, float] = (50.0, 500.0)
+
+    def draw(self, rng: np.random.Generator) -> dict:
+        """One sequence's sensor: keyword arguments of :func:`simulate_events`."""
+        d = {k: float(rng.uniform(*getattr(self, k))) for k in self.__dataclass_fields__}
+        d["contrast_off"] = d["contrast"] * d.pop("off_on_ratio")
+        return d
+
+    def fixed(self, **values) -> "SensorRanges":
+        """These ranges with the given fields (not None) fixed to one value."""
+        return dataclasses.replace(self, **{k: (float(v), float(v)) for k, v in values.items() if v is not None})
+
+    def to_dict(self) -> dict:
+        return {k: list(getattr(self, k)) for k in self.__dataclass_fields__}
+
+
+DSEC_SENSOR = SensorRanges()
 
 
 @dataclass
@@ -61,6 +100,7 @@ class SimulatedSequence:
     t0_us: int  # file time of image 0
     render_hz: float
     events: dict  # camera -> (x uint16, y uint16, t int64, p uint8), raw sensor coordinates
+    sensor: dict | None = None  # the drawn sensor parameters (simulate_events keywords)
     _rect: np.ndarray | None = None
 
     def image_time_us(self, index: int | np.ndarray) -> np.ndarray:
@@ -113,14 +153,29 @@ class SimulatedSequence:
         return np.where(ok, disp, 0.0).astype(np.float32), ok
 
 
-def sequence_name(index: int, split: str) -> str:
+def sequence_name(index: int, split: str, scenes: str = "train") -> str:
+    if scenes == "heldout":
+        return f"heldout_{index:02d}" if split == "train" else f"heldout_test_{index:02d}"
     return f"synth_{index:02d}" if split == "train" else f"synth_test_{index:02d}"
 
 
-def make_scene(seed: int, index: int, split: str, rig: Rig) -> Scene:
+def _seed_base(index: int, split: str, scenes: str) -> int:
+    if scenes not in SCENE_SETS:
+        raise ValueError(f"scenes must be one of {SCENE_SETS}, got {scenes!r}")
+    return (HELDOUT_INDEX_BASE if scenes == "heldout" else 0) + (index if split == "train" else TEST_INDEX_BASE + index)
+
+
+def scene_statistics(scenes: str = "train", stats: SceneStatistics | None = None) -> SceneStatistics:
+    """The statistics of a scene set: ``stats`` (DSEC's by default); held-out scenes take only held-out photos."""
+    stats = stats or DSEC_STATISTICS
+    return dataclasses.replace(stats, textures="heldout") if scenes == "heldout" else stats
+
+
+def make_scene(seed: int, index: int, split: str, rig: Rig, *, scenes: str = "train",
+               stats: SceneStatistics | None = None) -> Scene:
     """The scene of sequence ``index`` of ``split`` for ``seed`` (what :func:`write_dataset` uses)."""
-    base = index if split == "train" else TEST_INDEX_BASE + index
-    return random_scene(np.random.default_rng([seed, base, 0]), rig)
+    rng = np.random.default_rng([seed, _seed_base(index, split, scenes), 0])
+    return random_scene(rng, rig, scene_statistics(scenes, stats))
 
 
 def simulate_sequence(
@@ -130,25 +185,26 @@ def simulate_sequence(
     rig: Rig,
     *,
     duration_s: float = 2.0,
-    noise_rate_hz: float = 0.1,
-    refractory_us: float = 100.0,
-    contrast: float = 0.2,
-    contrast_std: float = 0.03,
+    sensor: SensorRanges = DSEC_SENSOR,
+    scenes: str = "train",
+    stats: SceneStatistics | None = None,
     render_hz: float | None = None,
     max_px_per_frame: float = 0.5,
 ) -> SimulatedSequence:
     """Simulate both cameras of sequence ``index`` of ``split`` (deterministic in its arguments).
 
-    ``render_hz=None`` picks the internal frame rate so that the image moves at most
-    ``max_px_per_frame`` between rendered frames (at least 100 Hz).
+    ``sensor``: the ranges this sequence's sensor is drawn from (both cameras share the draw, each has
+    its own per-pixel thresholds). ``render_hz=None`` picks the internal frame rate so that the image
+    moves at most ``max_px_per_frame`` between rendered frames (at least 100 Hz).
     """
-    base = index if split == "train" else TEST_INDEX_BASE + index
-    scene = make_scene(seed, index, split, rig)
+    base = _seed_base(index, split, scenes)
+    scene = make_scene(seed, index, split, rig, scenes=scenes, stats=stats)
     timing = np.random.default_rng([seed, base, 3])
     duration_us = int(round(duration_s * 1e6))
     t0_us = int(timing.integers(0, 5_000))
     t_offset = int(50_000_000_000 + (index if split == "train" else 500 + index) * 1_000_000_000
                    + timing.integers(0, 1_000_000))
+    params = sensor.draw(np.random.default_rng([seed, base, 4]))
     if render_hz is None:
         speed = scene.max_image_speed(duration_s)
         render_hz = float(np.clip(1.2 * speed / max_px_per_frame, 100.0, 5000.0))
@@ -158,14 +214,13 @@ def simulate_sequence(
     for cam_i, camera in enumerate(CAMERAS):
         pix, t, p = simulate_events(
             FrameRenderer(scene, camera), frame_times, rig.height * rig.width,
-            rng=np.random.default_rng([seed, base, 1 + cam_i]), contrast=contrast,
-            contrast_std=contrast_std, refractory_us=refractory_us, noise_rate_hz=noise_rate_hz,
+            rng=np.random.default_rng([seed, base, 1 + cam_i]), **params,
         )
         keep = t < duration_us
         pix, t, p = pix[keep], t[keep], p[keep]
         events[camera] = ((pix % rig.width).astype(np.uint16), (pix // rig.width).astype(np.uint16), t, p)
-    return SimulatedSequence(sequence_name(index, split), split, scene, duration_us, t_offset, t0_us,
-                             1e6 / dt_us, events)
+    return SimulatedSequence(sequence_name(index, split, scenes), split, scene, duration_us, t_offset, t0_us,
+                             1e6 / dt_us, events, sensor=params)
 
 
 # ------------------------------------------------------------------------------------- writing
@@ -270,11 +325,24 @@ def write_sequence(root: str | os.PathLike, seq: SimulatedSequence) -> dict:
     return {
         "name": seq.name, "split": seq.split, "t_offset": seq.t_offset, "t0_us": seq.t0_us,
         "duration_us": seq.duration_us, "render_hz": seq.render_hz,
+        "sensor": {k: round(v, 8) for k, v in (seq.sensor or {}).items()},
         "events": {c: int(seq.events[c][2].size) for c in CAMERAS},
         "flow_maps": len(flow_rows), "disparity_maps": len(disp_rows),
         "flow_valid_fraction": float(np.mean(valid_frac)) if valid_frac else 0.0,
         "disparity_valid_fraction": float(np.mean(disp_valid)) if disp_valid else 0.0,
     }
+
+
+def _progress(items: list, show: bool):
+    if not show:
+        return items
+    from tqdm import tqdm
+
+    return tqdm(items, desc="synth", unit="seq")
+
+
+def _simulate_and_write(index: int, split: str, *, root: Path, seed: int, rig: Rig, **kw) -> dict:
+    return write_sequence(root, simulate_sequence(seed, index, split, rig, **kw))
 
 
 def _sequence_dirs(root: Path, name: str, split: str) -> list[Path]:
@@ -296,23 +364,33 @@ def write_dataset(
     duration_s: float = 2.0,
     test_sequences: int = 1,
     val_sequences: int | None = None,
-    noise_rate_hz: float = 0.1,
-    refractory_us: float = 100.0,
-    contrast: float = 0.2,
+    noise_rate_hz: float | None = None,
+    refractory_us: float | None = None,
+    contrast: float | None = None,
+    sensor: SensorRanges = DSEC_SENSOR,
+    scenes: str = "train",
+    stats: SceneStatistics | None = None,
     distortion: float = 0.005,
     baseline: float = 0.6,
     render_hz: float | None = None,
     overwrite: bool = False,
     progress: bool = False,
+    workers: int = 1,
 ) -> dict:
     """Write a synthetic DSEC-format dataset to ``out_dir`` and return its ``synth_info.json`` dict.
 
     ``sequences`` training sequences (``synth_00``, ...), of which the last ``val_sequences``
     (default: a fifth, at least one when there are two or more) are named as held-out validation
     sequences in ``ematch_splits.json``; ``test_sequences`` test sequences (``synth_test_00``, ...).
+    ``sensor`` gives the ranges each sequence's sensor is drawn from; ``noise_rate_hz``,
+    ``refractory_us`` and ``contrast`` (the mean ON and OFF threshold), when given, fix those.
+    ``scenes="heldout"`` writes the held-out real-structure benchmark instead (``heldout_00``, ...;
+    textures only from :data:`~ematch_jax.data.photos.HELDOUT_PHOTOS`, its own seed space, every
+    sequence a validation sequence by default).
     ``distortion`` is the radial coefficient of the raw sensors (0: identity rectify maps).
     Refuses to write into a non-empty folder that is not a synthetic dataset unless ``overwrite``;
-    re-writing a synthetic dataset first removes the sequences it listed.
+    re-writing a synthetic dataset first removes the sequences it listed. ``workers > 1`` simulates
+    that many sequences at once in separate processes (the same files as one worker).
     """
     root = Path(out_dir)
     if sequences < 1 or test_sequences < 0:
@@ -323,10 +401,21 @@ def write_dataset(
         raise DataError(f"{root}: duration_s must be at least 0.3 s (one 100 ms flow pair), got {duration_s}")
     if duration_s > 4000:
         raise DataError(f"{root}: duration_s {duration_s} s overflows DSEC's uint32 microsecond times")
+    if scenes not in SCENE_SETS:
+        raise DataError(f"{root}: scenes must be one of {SCENE_SETS}, got {scenes!r}")
     if val_sequences is None:
-        val_sequences = max(1, round(sequences / 5)) if sequences >= 2 else 0
-    if not 0 <= val_sequences < sequences or (val_sequences and sequences < 2):
+        if scenes == "heldout":
+            val_sequences = sequences
+        else:
+            val_sequences = max(1, round(sequences / 5)) if sequences >= 2 else 0
+    if scenes == "heldout":
+        if not 0 <= val_sequences <= sequences:
+            raise DataError(f"{root}: val_sequences must be between 0 and the number of sequences")
+    elif not 0 <= val_sequences < sequences or (val_sequences and sequences < 2):
         raise DataError(f"{root}: val_sequences must leave at least one training sequence")
+    if contrast is not None:
+        sensor = sensor.fixed(contrast=contrast, off_on_ratio=1.0)
+    sensor = sensor.fixed(noise_rate_hz=noise_rate_hz, refractory_us=refractory_us)
 
     info_path = root / "synth_info.json"
     if root.exists() and any(root.iterdir()):
@@ -348,29 +437,32 @@ def write_dataset(
 
     rig = Rig.for_size(height, width, baseline=baseline, distortion=distortion)
     jobs = [(i, "train") for i in range(sequences)] + [(i, "test") for i in range(test_sequences)]
-    if progress:
-        from tqdm import tqdm
+    job = dict(root=root, seed=seed, rig=rig, duration_s=duration_s, sensor=sensor, scenes=scenes, stats=stats,
+               render_hz=render_hz)
+    if workers > 1:
+        from concurrent.futures import ProcessPoolExecutor
+        import multiprocessing
 
-        jobs = tqdm(jobs, desc="synth", unit="seq")
-    facts = []
-    for index, split in jobs:
-        seq = simulate_sequence(seed, index, split, rig, duration_s=duration_s, noise_rate_hz=noise_rate_hz,
-                                refractory_us=refractory_us, contrast=contrast, render_hz=render_hz)
-        facts.append(write_sequence(root, seq))
+        with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+            futures = [pool.submit(_simulate_and_write, index, split, **job) for index, split in jobs]
+            facts = [f.result() for f in _progress(futures, progress)]
+    else:
+        facts = [_simulate_and_write(index, split, **job) for index, split in _progress(jobs, progress)]
 
-    train_names = [sequence_name(i, "train") for i in range(sequences)]
+    train_names = [sequence_name(i, "train", scenes) for i in range(sequences)]
     val = train_names[len(train_names) - val_sequences:] if val_sequences else []
     _replace_text(root / "ematch_splits.json",
                   json.dumps({"flow": {"val": val}, "disparity": {"val": val}}, indent=2) + "\n")
     info = {
         "generator": "ematch_jax.data.synth", "version": SYNTH_VERSION, "seed": seed,
         "height": height, "width": width, "duration_s": duration_s,
-        "params": {"noise_rate_hz": noise_rate_hz, "refractory_us": refractory_us, "contrast": contrast,
-                   "render_hz": render_hz},
+        "scenes": scenes,
+        "params": {"sensor": sensor.to_dict(), "render_hz": render_hz,
+                   "scene_statistics": scene_statistics(scenes, stats).to_dict()},
         "rig": rig.to_dict(),
         "layout": {"test_ground_truth": "test_ground_truth/{optical_flow,disparity}/<seq>/... as in training"},
         "splits": {"train": train_names, "val": val,
-                   "test": [sequence_name(i, "test") for i in range(test_sequences)]},
+                   "test": [sequence_name(i, "test", scenes) for i in range(test_sequences)]},
         "sequences": facts,
     }
     _replace_text(info_path, json.dumps(info, indent=2) + "\n")

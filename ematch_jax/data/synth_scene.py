@@ -11,8 +11,11 @@ Conventions
 - Surfaces: id 0 is a large slightly tilted background plane (static); ids ``1..J`` are
   fronto-parallel textured rectangles / ellipses at their own depths, each translating along a
   smooth bounded path. Every trajectory is a sum of sinusoids, so any time can be evaluated exactly.
-- Textures are multi-octave periodic value noise plus hard-edged shapes, one texel of about one
-  pixel at the surface's nominal depth, sampled bilinearly (background periodic, objects clamped).
+  :class:`SceneStatistics` sets the ranges (by default DSEC's: disparities up to about 90 px and
+  flows of 30+ px per 100 ms at 640 px width).
+- Textures are multi-octave periodic value noise plus hard-edged shapes, or crops of natural
+  photographs (:mod:`ematch_jax.data.photos`), one texel of about one pixel at the surface's nominal
+  depth, sampled bilinearly (background periodic, objects clamped).
 
 Two renderers describe the same scene: :meth:`Scene.raycast` (any points, float64; used for the
 ground truth) and :class:`FrameRenderer` (a whole sensor frame, float32, each planar surface as a
@@ -479,32 +482,76 @@ def _sinusoids(rng: np.random.Generator, offset: np.ndarray, vmax: np.ndarray, k
     return Sinusoids(offset, amp, omega, phase)
 
 
-def random_scene(rng: np.random.Generator, rig: Rig) -> Scene:
-    """A random scene for ``rig``: flows of a few to ~40 px and disparities ~4-45 px at 640 px width,
-    scaled with the rig's focal length (i.e. with resolution)."""
+@dataclass(frozen=True)
+class SceneStatistics:
+    """What :func:`random_scene` draws, in pixels at DSEC's 640 px width and 100 ms (scaled with the rig's
+    focal length, i.e. with resolution). The defaults cover DSEC's ranges: disparities from about 1 px
+    (far background) to 90 px (objects 3.7 m from its 0.6 m-baseline rig), flows up to 30+ px per 100 ms
+    from objects moving on their own over a moving, turning camera.
+
+    ``textures``: ``"procedural"`` (value noise and shapes), ``"photos"`` (crops of
+    :data:`~ematch_jax.data.photos.TRAIN_PHOTOS`), ``"mixed"`` (each surface a photo with probability
+    ``photo_fraction``) or ``"heldout"`` (only :data:`~ematch_jax.data.photos.HELDOUT_PHOTOS`).
+    """
+
+    object_disparity: tuple[float, float] = (8.0, 90.0)  # px, log-uniform per object (sets its depth)
+    background_disparity: tuple[float, float] = (2.0, 16.0)  # px at the background plane's centre
+    objects: tuple[int, int] = (3, 7)  # number of moving objects, [low, high)
+    object_speed: float = 30.0  # px per 100 ms: upper bound of an object's own lateral image speed
+    camera_speed: tuple[float, float, float] = (1.5, 0.5, 2.0)  # m/s along x, y, z (forward)
+    camera_turn: tuple[float, float, float] = (0.15, 0.45, 0.1)  # rad/s pitch, yaw, roll (0.45: 25 px)
+    textures: str = "mixed"
+    photo_fraction: float = 0.6
+
+    def to_dict(self) -> dict:
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.__dict__.items()}
+
+
+DSEC_STATISTICS = SceneStatistics()
+
+
+def _surface_texture(rng: np.random.Generator, h: int, w: int, *, periodic: bool,
+                     stats: SceneStatistics) -> np.ndarray:
+    from ematch_jax.data.photos import HELDOUT_PHOTOS, TEXTURE_SETS, TRAIN_PHOTOS, photo_texture
+
+    kind = stats.textures
+    if kind not in TEXTURE_SETS:
+        raise ValueError(f"textures must be one of {TEXTURE_SETS}, got {kind!r}")
+    if kind == "heldout":
+        return photo_texture(rng, h, w, HELDOUT_PHOTOS)
+    if kind == "photos" or (kind == "mixed" and rng.random() < stats.photo_fraction):
+        return photo_texture(rng, h, w, TRAIN_PHOTOS)
+    return make_texture(rng, h, w, periodic=periodic)
+
+
+def random_scene(rng: np.random.Generator, rig: Rig, stats: SceneStatistics = DSEC_STATISTICS) -> Scene:
+    """A random scene for ``rig`` with the ranges of ``stats`` (see :class:`SceneStatistics`)."""
     f = rig.focal
-    # camera: bounded smooth motion (lateral dominant), small rotations
-    # (speeds: m/s and rad/s; at 640 px, 1 m/s at 10 m is 5.6 px per 100 ms, 0.1 rad/s is 5.6 px)
-    cam_pos = _sinusoids(rng, np.zeros(3), np.array([6.0, 1.5, 1.2]), 2, (3.0, 8.0))
-    cam_rot = _sinusoids(rng, np.zeros(3), np.array([0.15, 0.45, 0.1]), 2, (3.0, 8.0))
+    f640 = FOCAL_AT_640  # ranges are stated at 640 px width; depths are the same at any resolution
+    fb640 = f640 * rig.baseline
+    # camera: bounded smooth motion (forward and lateral), turning mostly about the vertical axis
+    cam_pos = _sinusoids(rng, np.zeros(3), np.array(stats.camera_speed), 2, (3.0, 8.0))
+    cam_rot = _sinusoids(rng, np.zeros(3), np.array(stats.camera_turn), 2, (3.0, 8.0))
 
     # background: far plane, tilted by up to ~15 degrees
-    z_bg = rng.uniform(28.0, 55.0)
+    z_bg = fb640 / float(np.exp(rng.uniform(*np.log(stats.background_disparity))))
     tilt = rotation_matrices(np.array([[rng.uniform(-0.26, 0.26), rng.uniform(-0.26, 0.26), 0.0]]))[0]
     normal = tilt @ np.array([0.0, 0.0, 1.0])
     e1, e2 = tilt @ np.array([1.0, 0.0, 0.0]), tilt @ np.array([0.0, 1.0, 0.0])
     bg_point = np.array([0.0, 0.0, z_bg])
 
-    # objects: fronto-parallel, at distinct depths well in front of the background
-    n_obj = int(rng.integers(3, 6))
-    z_obj = rng.uniform(10.0, 24.0, n_obj)
+    # objects: fronto-parallel, depths log-uniform in disparity, each moving at most object_speed px/100 ms
+    n_obj = int(rng.integers(*stats.objects))
+    z_obj = fb640 / np.exp(rng.uniform(*np.log(stats.object_disparity), n_obj))
     half_px = rng.uniform(0.07, 0.2, n_obj) * rig.width
     aspect = rng.uniform(0.5, 1.6, n_obj)
     half = np.stack([half_px * z_obj / f, half_px * aspect * z_obj / f], axis=-1)
     u0 = rng.uniform(0.1, 0.9, n_obj) * rig.width
     v0 = rng.uniform(0.15, 0.85, n_obj) * rig.height
     centre0 = np.stack([(u0 - rig.cx) * z_obj / f, (v0 - rig.cy) * z_obj / f, z_obj], axis=-1)
-    obj_motion = _sinusoids(rng, centre0, np.tile(np.array([[4.5, 1.5, 0.6]]), (n_obj, 1)), 2, (4.0, 10.0))
+    v_lat = stats.object_speed / 0.1 * z_obj / f640  # m/s giving object_speed px per 100 ms at 640 px
+    vmax = np.stack([v_lat, v_lat / 3, 0.05 * z_obj], axis=-1)
+    obj_motion = _sinusoids(rng, centre0, vmax, 2, (4.0, 10.0))
     ellipse = rng.random(n_obj) < 0.4
 
     # textures: ~1 texel per pixel at each surface's nominal depth
@@ -515,7 +562,7 @@ def random_scene(rng: np.random.Generator, rig: Rig) -> Scene:
                                for (hx, hy), tx in zip(half, texel[1:])]
     textures = []
     for s, (h, w) in enumerate(shapes):
-        tex = make_texture(rng, h, w, periodic=s == 0)
+        tex = _surface_texture(rng, h, w, periodic=s == 0, stats=stats)
         if s > 0:  # each object has its own brightness and contrast
             tex = np.clip(rng.uniform(0.6, 1.4) * (tex - 0.5) + rng.uniform(0.3, 0.7), 0.03, 1.0)
         textures.append(tex.astype(np.float32))
