@@ -136,12 +136,22 @@ def main(argv=None) -> int:
     p.add_argument("--quick", action="store_true", help="smoke run: 64x96, 2 repeats, 512 matmul")
     p.add_argument("--ops", choices=("auto", "cpu", "xla"), default="auto",
                    help="the model's operations (ematch_jax.kernels.resolve_ops; default auto)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE",
+                   help="model config override of the preset, e.g. dtype=bfloat16 (not with --checkpoint)")
     p.add_argument("--out", help="also write the JSON here")
     p.add_argument("--profile", metavar="DIR",
                    help="also run each task once under jax.profiler.trace into DIR and report time per stage")
     args = p.parse_args(argv)
     if args.quick:
         args.height, args.width, args.repeats, args.matmul_n = 64, 96, 2, 512
+    if args.overrides and args.checkpoint:
+        p.error("--set overrides the preset's config; it does not apply to --checkpoint")
+    from ematch_jax.train.recipes import parse_value
+
+    overrides = {}
+    for item in args.overrides:
+        k, v = item.split("=", 1)
+        overrides[k.removeprefix("model.")] = parse_value(v)
 
     import jax
 
@@ -158,7 +168,7 @@ def main(argv=None) -> int:
     else:
         from ematch_jax.model import get_config
 
-        cfg = get_config(args.preset, compat=args.compat)
+        cfg = get_config(args.preset, **{"compat": args.compat, **overrides})
         predictor = Predictor(build_model(cfg, random_params(cfg), ops=ops), cfg)
     cfg = predictor.cfg
     setup_s = time.perf_counter() - t0
@@ -221,6 +231,7 @@ def main(argv=None) -> int:
         "benchmark": "bench_model",
         "model": {"preset": None if args.checkpoint else args.preset, "checkpoint": args.checkpoint,
                   "parameters": count_params(predictor.model), "tasks": list(cfg.tasks), "compat": cfg.compat,
+                  "dtype": cfg.dtype, "overrides": overrides,
                   "mode": "train (all predictions)" if args.train else "inference (last prediction)"},
         "input": {"batch": args.batch, "height": h, "width": w, "bins": cfg.bins,
                   "requested": [args.height, args.width]},

@@ -185,6 +185,7 @@ def main(argv=None) -> int:
     ap.add_argument("--profile", metavar="DIR",
                     help="also run one step under jax.profiler.trace into DIR and report op time per model stage")
     ap.add_argument("--quick", action="store_true", help="smoke test: tiny model, 64x64, 1 repeat")
+    ap.add_argument("--matmul-n", type=int, default=2048, help="size of the matmul peak measurement")
     ap.add_argument("--ops", choices=("auto", "cpu", "xla"), default="auto",
                     help="the model's operations (ematch_jax.kernels.resolve_ops; default auto)")
     args = ap.parse_args(argv)
@@ -201,7 +202,7 @@ def main(argv=None) -> int:
     from ematch_jax.kernels import resolve_ops
 
     ops = resolve_ops(args.ops)
-    probe = _bench.matmul_probe()  # fp32 2048^2 @ 2048^2, median of 3: the machine's FLOP/s now
+    probe = _bench.matmul_probe(args.matmul_n)  # fp32 n^2 @ n^2 (2048), median of 3: the machine's FLOP/s now
     peak = probe()
     out = {
         "benchmark": "train_step",
