@@ -64,6 +64,12 @@ def test_run_passes_the_settings_and_the_held_out_constant(synth_root, tmp_path,
                 {"step": 30, "kind": "train", "time": 141.0}])
 
     monkeypatch.setattr(demo, "_cli", fake_cli)
+    held = {"data": "heldout", "samples": {"flow": 3, "disparity": 3},
+            "metrics": {"flow": {"zero flow": {"EPE": 5.0}, "demo model": {"EPE": 4.0}, demo.SHIPPED: {"EPE": 2.0}},
+                        "disparity": {"best constant (9.00 px)": {"MAE": 9.0}, "demo model": {"MAE": 8.0},
+                                      demo.SHIPPED: {"MAE": 3.0}}}}
+    held_calls = []
+    monkeypatch.setattr(demo, "heldout_comparison", lambda root, model_dir, **kw: held_calls.append(model_dir) or held)
     out = tmp_path / "demo"
     (out / "data").parent.mkdir(parents=True, exist_ok=True)
     (out / "data").symlink_to(synth_root, target_is_directory=True)
@@ -90,6 +96,10 @@ def test_run_passes_the_settings_and_the_held_out_constant(synth_root, tmp_path,
     assert set(summary["seconds"]) >= {"voxel cache", "train the tiny unified model", "total"}
     md = (out / "summary.md").read_text()
     assert "25.0% of zero flow's" in md and "2.05 s per unified step" in md and "| total |" in md
+    # the held-out real-structure scenes: the demo's own model (its export) beside the shipped one
+    assert [str(p) for p in held_calls] == [str(out / "train" / "export" / "last")]
+    assert summary["heldout_real_structure"]["metrics"]["flow"][demo.SHIPPED]["EPE"] == 2.0
+    assert f"| {demo.SHIPPED} | 2.000 |" in md and "| demo model | 8.000 |" in md
 
 
 def _write(path, doc, lines=None):

@@ -6,7 +6,10 @@
 4. ``eval``: the model and the trivial baselines (zero flow; the best constant disparity, i.e. the median
    of the evaluated pixels' ground truth, the constant with the least MAE there) on the held-out
    sequences, with pictures of predictions beside the input voxels and the ground truth;
-5. a summary (``summary.json`` and ``summary.md``) of how far the model beats the baselines.
+5. the held-out real-structure benchmark (:mod:`ematch_jax.eval.heldout`: photographs no training set
+   uses): the demo's model beside the package's shipped one (``builtin:synthetic-tiny``, trained for
+   longer on DSEC-like data) and the same baselines;
+6. a summary (``summary.json`` and ``summary.md``) of how far the models beat the baselines.
 
 Every step is one of the CLI's own commands, run in-process; rerunning the demo with the same
 folder resumes: existing data and cache are kept and a finished training run is not repeated.
@@ -24,7 +27,7 @@ from __future__ import annotations
 
 import argparse
 
-from ematch_jax.cli.options import add_no_progress_argument, add_ops_argument
+from ematch_jax.cli.options import add_no_progress_argument, add_ops_argument, ops_from_args
 import time
 
 HELP = "synthesise data, train the tiny unified model, evaluate, draw pictures"
@@ -51,6 +54,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of data, initialisation and training (default 0)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="training overrides passed on to `ematch-jax train` (repeatable)")
+    p.add_argument("--no-heldout", action="store_true",
+                   help="skip step 5 (the held-out real-structure scenes and the shipped model)")
     add_no_progress_argument(p, help="no progress bars")
     add_ops_argument(p)
 
@@ -113,7 +118,7 @@ def run(args: argparse.Namespace) -> int:
     data, cache, workdir, reports = out / "data", out / "cache", out / "train", out / "eval"
     quiet = ["--no-progress"] if args.no_progress else []
 
-    clock.step("1/5 synthetic DSEC-format data")
+    clock.step("1/6 synthetic DSEC-format data")
     if _synth_matches(data, args):
         print(f"{data}: already there, kept")
     else:
@@ -121,10 +126,10 @@ def run(args: argparse.Namespace) -> int:
               "--height", str(args.height), "--width", str(args.width), "--duration-s", str(args.duration_s), "--force",
               *quiet])
 
-    clock.step("2/5 voxel cache")
+    clock.step("2/6 voxel cache")
     _cli(["cache-voxels", "--data", str(data), "--task", "both", "--split", "all", "--out", str(cache), *quiet])
 
-    clock.step("3/5 train the tiny unified model")
+    clock.step("3/6 train the tiny unified model")
     train_argv = ["train", "--data", str(data), "--task", "unified", "--recipe", "tiny", "--workdir", str(workdir),
                   "--steps", str(args.steps), "--cache-dir", str(cache), "--seed", str(args.seed), "--ops", args.ops,
                   *quiet]
@@ -134,7 +139,7 @@ def run(args: argparse.Namespace) -> int:
     _cli(train_argv)
     model_dir = workdir / "export" / "last"
 
-    clock.step("4/5 evaluate on the held-out sequences")
+    clock.step("4/6 evaluate on the held-out sequences")
     constant = held_out_median_disparity(data)
     print(f"best constant disparity: {constant:.4f} px (median of the held-out ground truth)")
     runs = {
@@ -151,8 +156,15 @@ def run(args: argparse.Namespace) -> int:
               "--cache-dir", str(cache), *extra, *pictures, *quiet])
         results[(task, name)] = json.loads(path.read_text())["overall"]
 
-    clock.step("5/5 summary")
+    heldout = None
+    if not getattr(args, "no_heldout", False):
+        clock.step("5/6 the held-out real-structure scenes: this model and the shipped one")
+        heldout = heldout_comparison(out / "heldout", model_dir, ops=args.ops, progress=not args.no_progress)
+
+    clock.step("6/6 summary")
     summary = _summarise(results)
+    if heldout is not None:
+        summary["heldout_real_structure"] = heldout
     clock.stop()
     summary["best_constant_disparity_px"] = constant
     summary["seconds"] = clock.table()
@@ -164,6 +176,25 @@ def run(args: argparse.Namespace) -> int:
     print(md)
     print(f"pictures: {out / 'pictures'}   metrics: {reports}   training logs: {workdir}")
     return 0
+
+
+SHIPPED = "builtin:synthetic-tiny"
+
+
+def heldout_comparison(root, model_dir, *, ops: str = "auto", progress: bool = False) -> dict:
+    """Pooled flow EPE and disparity MAE of the demo's model, the shipped model (when the package has
+    it) and the trivial baselines on the held-out real-structure benchmark (built under ``root`` once)."""
+    from ematch_jax.eval.heldout import build_heldout, evaluate_heldout
+    from ematch_jax.io.model_dir import builtin_models
+
+    build_heldout(root, progress=progress)
+    models = {"demo model": str(model_dir)}
+    if SHIPPED.split(":", 1)[1] in builtin_models():
+        models[SHIPPED] = SHIPPED
+    doc = evaluate_heldout(root, models, progress=progress, ops=ops_from_args(argparse.Namespace(ops=ops)))
+    table = {task: {row["name"]: dict(row["result"]["overall"]["pooled"]) for row in rows}
+             for task, rows in doc["rows"].items()}
+    return {"data": str(root), "samples": doc["samples"], "metrics": table}
 
 
 def held_out_median_disparity(data) -> float:
@@ -204,6 +235,20 @@ def _markdown(summary: dict) -> str:
     lines.append(f"flow EPE is {summary['flow_epe_vs_zero_flow']:.1%} of zero flow's; "
                  f"disparity MAE is {summary['disparity_mae_vs_best_constant']:.1%} of the best constant's"
                  + (f" ({summary['best_constant_disparity_px']:.3f} px)." if "best_constant_disparity_px" in summary else "."))
+    held = summary.get("heldout_real_structure")
+    if held:
+        lines += [f"Held-out real-structure scenes ({held['data']}: photographs no training set uses), pooled:", ""]
+        for task, key in (("flow", "EPE"), ("disparity", "MAE")):
+            lines += [f"| {task} | {key} |", "|---|---|"]
+            lines += [f"| {name} | {vals.get(key, float('nan')):.3f} |" for name, vals in held["metrics"][task].items()]
+            lines.append("")
+        flow, disp = held["metrics"].get("flow", {}), held["metrics"].get("disparity", {})
+        if SHIPPED in flow and "demo model" in flow:
+            lines += [f"There the shipped model's flow EPE is {flow[SHIPPED]['EPE']:.2f} px against this demo model's "
+                      f"{flow['demo model']['EPE']:.2f} px, its disparity MAE {disp[SHIPPED]['MAE']:.2f} px against "
+                      f"{disp['demo model']['MAE']:.2f} px: what longer training on DSEC-like data buys.", ""]
+        else:
+            lines += [f"({SHIPPED} is not in this installation.)", ""]
     if "seconds" in summary:
         lines += ["", "| stage | wall s | CPU s |", "|---|---|---|"]
         lines += [f"| {name} | {t['wall_s']:.0f} | {t['cpu_s']:.0f} |" for name, t in summary["seconds"].items()]

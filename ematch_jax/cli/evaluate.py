@@ -78,7 +78,7 @@ def run(args: argparse.Namespace) -> int:
     bins = args.bins
     model_info = {}
     if args.checkpoint is not None:
-        from ematch_jax.io.model_dir import read_config
+        from ematch_jax.io.model_dir import read_config, resolve_model_dir
 
         cfg, _ = read_config(args.checkpoint)
         if args.task not in cfg.tasks:
@@ -96,7 +96,7 @@ def run(args: argparse.Namespace) -> int:
 
     if args.checkpoint is not None:
         predict_fn, predictor = checkpoint_predictor(args.checkpoint, args.task, x64=args.x64, ops=ops_from_args(args))
-        what = {"checkpoint": str(Path(args.checkpoint).resolve()), **model_info, "ops": predictor.model.ops.describe()}
+        what = {"checkpoint": str(resolve_model_dir(args.checkpoint).resolve()), **model_info, "ops": predictor.model.ops.describe()}
     elif args.baseline == "zero-flow":
         predict_fn = zero_flow_predictor()
         what = {"baseline": "zero-flow"}

@@ -29,6 +29,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from ematch_jax.io.model_dir import resolve_model_dir
+
 import numpy as np
 
 from ematch_jax.cli.options import ops_from_args
@@ -175,7 +177,7 @@ def run_dsec(args) -> int:
     finally:
         bar.close()
     for seq, records in written.items():
-        doc = {"checkpoint": str(Path(args.checkpoint).resolve()), "checkpoint_parameters": predictor.fingerprint(),
+        doc = {"checkpoint": str(resolve_model_dir(args.checkpoint).resolve()), "checkpoint_parameters": predictor.fingerprint(),
                "data": str(root.resolve()), "split": args.split, "sequence": seq, "task": args.task,
                "samples": records}
         if args.task == "flow":

@@ -25,7 +25,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data", required=True, help="DSEC-format data folder (real DSEC or `ematch-jax synth` output)")
     parser.add_argument("--task", required=True, choices=["flow", "disparity", "unified"],
                         help=task_help(("flow", "disparity", "unified"), "what to train"))
-    parser.add_argument("--recipe", default="tiny", choices=["tiny", "paper-stage1", "paper-stage2"],
+    parser.add_argument("--recipe", default="tiny", choices=["tiny", "synthetic-cpu", "paper-stage1", "paper-stage2"],
                         help="preset of every training setting (default: tiny)")
     parser.add_argument("--workdir", required=True, help="run folder: checkpoints, logs, exports; rerun to resume")
     parser.add_argument("--init-from", default=None, metavar="MODEL_DIR",

@@ -15,7 +15,7 @@ import json
 from pathlib import Path
 from typing import Any, Callable
 
-#: the benchmark: 8 one-second sequences at half DSEC's resolution (72 flow and 80 disparity samples)
+#: the benchmark: 8 one-second sequences at half DSEC's resolution (64 flow and 72 disparity samples)
 HELDOUT_SETTINGS = dict(seed=0, sequences=8, height=240, width=320, duration_s=1.0)
 METRIC = {"flow": "EPE", "disparity": "MAE"}
 

@@ -34,7 +34,8 @@ from ematch_jax.errors import CheckpointError
 from ematch_jax.io.files import jsonable
 
 __all__ = [
-    "save_model", "load_model", "load_params", "read_config", "is_model_directory",
+    "save_model", "load_model", "load_params", "read_config", "is_model_directory", "resolve_model_dir",
+    "builtin_models",
     "flatten_params", "clean_partial_saves", "settled_async_loops",
 ]
 
@@ -267,6 +268,30 @@ def _swap_into_place(tmp: Path, directory: Path) -> None:
 # ---------------------------------------------------------------------------------------------- load
 
 
+BUILTIN_PREFIX = "builtin:"
+BUILTIN_ROOT = Path(__file__).resolve().parent.parent / "builtin"  # ematch_jax/builtin/<name>/ (package data)
+
+
+def builtin_models() -> list[str]:
+    """Names of the model directories shipped with the package (``--checkpoint builtin:NAME``)."""
+    if not BUILTIN_ROOT.is_dir():
+        return []
+    return sorted(p.name for p in BUILTIN_ROOT.iterdir() if (p / CONFIG_FILE).is_file())
+
+
+def resolve_model_dir(directory) -> Path:
+    """The folder of a model directory: ``builtin:NAME`` is the package's own model ``NAME``
+    (:func:`builtin_models`), anything else a path."""
+    text = os.fspath(directory)
+    if not text.startswith(BUILTIN_PREFIX):
+        return Path(directory)
+    name = text[len(BUILTIN_PREFIX):]
+    if name not in builtin_models():
+        raise CheckpointError(f"{text}: no such built-in model (built in: {', '.join(builtin_models()) or 'none'})")
+    return BUILTIN_ROOT / name
+
+
+
 def read_config(directory):
     """``(cfg, metadata)`` of a model directory; :class:`CheckpointError` when unreadable.
 
@@ -276,7 +301,7 @@ def read_config(directory):
     """
     from ematch_jax.model import EMatchConfig
 
-    d = Path(directory)
+    d = resolve_model_dir(directory)
     if not d.exists():
         raise CheckpointError(f"{d}: no such model directory")
     path = d / CONFIG_FILE
@@ -308,7 +333,7 @@ def load_params(directory) -> dict:
     """
     import orbax.checkpoint as ocp
 
-    d = Path(directory)
+    d = resolve_model_dir(directory)
     read_config(d)  # a clear error when this is no model directory
     pdir = (d / PARAMS_DIR).absolute()
     if not pdir.is_dir():
@@ -387,5 +412,5 @@ def load_model(directory, *, dtype=None, ops=None):
         except ValueError as e:
             raise CheckpointError(f"{directory}: cannot load with dtype {dtype!r} ({e})") from None
     params = load_params(directory)
-    model = build_model(cfg, params, where=str(Path(directory) / PARAMS_DIR), dtype=dtype, ops=ops)
+    model = build_model(cfg, params, where=str(resolve_model_dir(directory) / PARAMS_DIR), dtype=dtype, ops=ops)
     return model, cfg

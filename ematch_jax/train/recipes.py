@@ -9,6 +9,11 @@ Presets (:data:`RECIPES`, :func:`get_recipe`):
 - ``tiny``: the tiny model on small crops; learns visibly within minutes on a 2-core CPU on
   synthetic data (OneCycle over exactly ``steps``).
 
+- ``synthetic-cpu``: the tiny model trained for about an hour and a half on a 2-core CPU on DSEC-like
+  synthetic data (``ematch-jax synth``'s defaults at 240x320); full-width crops, so the stereo head's
+  global 1-D matcher sees the whole rows it is evaluated on. ``experiments/train_builtin.py`` runs it
+  end to end; its result is the package's ``builtin:synthetic-tiny``.
+
 ``--set key=value`` overrides any field (:func:`apply_overrides`); ``model.<field>=value`` goes to the
 model config (``EMatchConfig`` fields, e.g. ``model.use_sca=false``, ``model.remat=true``,
 ``model.dtype=bfloat16``). Values are parsed by the field's type, strictly: booleans take only
@@ -469,6 +474,9 @@ RECIPES: dict[str, dict[str, Any]] = {
                          schedule_extra=None, log_every=100, ckpt_every=1000, val_every=10_000),
     "tiny": dict(model_preset="tiny", steps=300, crop=(96, 128), batch_size=4, lr=4e-4, pct_start=0.05,
                  schedule_extra=0, log_every=10, ckpt_every=50, keep_last=2, val_every=100, val_max_samples=32),
+    "synthetic-cpu": dict(model_preset="tiny", steps=1800, crop=(128, 320), batch_size=2, lr=8e-4, pct_start=0.05,
+                          schedule_extra=0, log_every=20, ckpt_every=100, keep_last=2, val_every=400,
+                          val_max_samples=32),
 }
 
 
