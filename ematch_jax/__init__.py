@@ -20,6 +20,7 @@ _LAZY = {
     "disparity_metrics": "ematch_jax.eval.metrics",
     "evaluate": "ematch_jax.eval.evaluation",
     "load_exported": "ematch_jax.io.export",
+    "load_onnx": "ematch_jax.io.onnx_export",
 }
 
 

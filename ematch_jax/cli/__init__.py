@@ -20,7 +20,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "eval": ("ematch_jax.cli.evaluate", "evaluate a checkpoint on a DSEC-format split"),
     "submit": ("ematch_jax.cli.submit", "write a DSEC test-set submission"),
     "check-submission": ("ematch_jax.cli.check_submission", "check a DSEC submission against the benchmark's rules"),
-    "export": ("ematch_jax.cli.export", "export a checkpoint's network (jax.export, CPU and CUDA) for use without the model code"),
+    "export": ("ematch_jax.cli.export", "export a checkpoint's network for use without the model code (jax.export for CPU and CUDA, or ONNX)"),
 }
 
 

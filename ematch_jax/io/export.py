@@ -10,7 +10,8 @@ anyone with ``jax`` and ``numpy`` runs it::
     exp = jax.export.deserialize(open("model.jaxexport", "rb").read())
     flow = exp.call(v0, v1)          # (B, H, W, 2) float32; disparity (B, H, W)
 
-:func:`load_exported` does that and checks the inputs against the contract.
+:func:`load_exported` does that and checks the inputs against the contract. :func:`eval_forward` is the
+function exported, also what :mod:`ematch_jax.io.onnx_export` converts to ONNX.
 """
 from __future__ import annotations
 
@@ -21,15 +22,17 @@ import numpy as np
 
 from ematch_jax.errors import DataError
 
-__all__ = ["export_network", "write_exported", "load_exported", "CONTRACT_VERSION"]
+__all__ = ["eval_forward", "export_network", "write_exported", "load_exported", "CONTRACT_VERSION"]
 
 CONTRACT_VERSION = 1
 
 
-def export_network(model, cfg, *, task: str, height: int, width: int, batch: int = 1,
-                   platforms: tuple[str, ...] = ("cpu", "cuda")):
-    """``(jax.export.Exported, contract dict)`` of ``model``'s eval-mode ``task`` forward for ``(batch, height,
-    width, bins)`` float32 pairs; ``model`` is an ``EMatch`` built with the plain ``Ops()``."""
+def eval_forward(model, cfg, *, task: str, height: int, width: int, batch: int = 1):
+    """``(forward, spec, contract)``: the eval-mode ``task`` forward ``forward(v0, v1)`` of ``model`` (an ``EMatch``
+    built with the plain ``Ops()``) for ``spec`` = ``(batch, height, width, bins)`` float32 pairs, zero-padded
+    inside to the stride and cropped back, the parameters closed over; and its input contract (the format's
+    fields added by the caller). What :func:`export_network` and the ONNX export
+    (:func:`ematch_jax.io.onnx_export.export_onnx`) both convert."""
     import jax
     import jax.numpy as jnp
     from flax import nnx
@@ -52,10 +55,9 @@ def export_network(model, cfg, *, task: str, height: int, width: int, batch: int
         return out[:, :height, :width]
 
     spec = jax.ShapeDtypeStruct((batch, height, width, int(cfg.bins)), jnp.float32)
-    exported = jax.export.export(jax.jit(forward), platforms=tuple(platforms))(spec, spec)
     out_shape = (batch, height, width, 2) if task == "flow" else (batch, height, width)
     contract = {
-        "contract_version": CONTRACT_VERSION, "task": task, "platforms": list(platforms),
+        "contract_version": CONTRACT_VERSION, "task": task,
         "inputs": {"v0": [batch, height, width, int(cfg.bins)], "v1": [batch, height, width, int(cfg.bins)],
                    "dtype": "float32", "layout": "NHWC (batch, height, width, voxel bins)",
                    "meaning": ("v0: reference window voxels, v1: target window (flow)" if task == "flow"
@@ -64,6 +66,19 @@ def export_network(model, cfg, *, task: str, height: int, width: int, batch: int
                    "meaning": "flow (u, v) in px" if task == "flow" else "disparity in px (>= 0)"},
         "model_config": cfg.to_dict(),
     }
+    return forward, spec, contract
+
+
+def export_network(model, cfg, *, task: str, height: int, width: int, batch: int = 1,
+                   platforms: tuple[str, ...] = ("cpu", "cuda")):
+    """``(jax.export.Exported, contract dict)`` of ``model``'s eval-mode ``task`` forward for ``(batch, height,
+    width, bins)`` float32 pairs; ``model`` is an ``EMatch`` built with the plain ``Ops()``."""
+    import jax
+
+    forward, spec, contract = eval_forward(model, cfg, task=task, height=height, width=width, batch=batch)
+    exported = jax.export.export(jax.jit(forward), platforms=tuple(platforms))(spec, spec)
+    contract = {"contract_version": contract.pop("contract_version"), "format": "jaxexport",
+                "task": contract.pop("task"), "platforms": list(platforms), **contract}
     return exported, contract
 
 
