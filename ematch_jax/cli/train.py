@@ -40,7 +40,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "field (model.use_sca=false, model.remat=true, model.dtype=bfloat16); repeatable")
     parser.add_argument("--num-devices", type=int, default=None, help="devices of the data-parallel mesh (default: all)")
     parser.add_argument("--multihost", action="store_true",
-                        help="multi-process run: call jax.distributed.initialize() (also EMATCH_MULTIHOST=1)")
+                        help="multi-process run (also EMATCH_MULTIHOST=1): join the jax.distributed cluster of "
+                             "JAX_COORDINATOR_ADDRESS=host:port (served by process 0), JAX_NUM_PROCESSES and "
+                             "JAX_PROCESS_ID, or the one SLURM describes; only process 0 writes logs and exports")
+    parser.add_argument("--coordinator-timeout", type=int, default=None, metavar="SECONDS",
+                        help="with --multihost: seconds to join the cluster before exiting with an error naming the "
+                             "coordinator's address (default 300; same as --set coordinator_timeout=...)")
     add_no_progress_argument(parser)
     parser.add_argument("--ops", choices=("auto", "cpu", "xla"), default=None,
                         help=OPS_HELP.replace("the run's outputs", "the workdir's config.json and ops.json") + "; same as --set ops=...")
@@ -56,7 +61,7 @@ def run(args) -> int:
     kw = {"mode": args.task, "data": args.data, "workdir": args.workdir}
     if args.init_from:
         kw["init_from"] = args.init_from
-    for name in ("steps", "batch_size", "cache_dir", "seed", "num_devices", "ops"):
+    for name in ("steps", "batch_size", "cache_dir", "seed", "num_devices", "ops", "coordinator_timeout"):
         value = getattr(args, name)
         if value is not None:
             kw[name] = value

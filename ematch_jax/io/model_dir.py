@@ -226,7 +226,7 @@ def save_model(directory, cfg, params, metadata: dict | None = None, *, overwrit
     tmp = directory.parent / f".{directory.name}.tmp-{uuid.uuid4().hex[:8]}"
     try:
         tmp.mkdir()
-        with settled_async_loops(), ocp.StandardCheckpointer() as ckptr:
+        with settled_async_loops(), ocp.StandardCheckpointer(**_this_process_only()) as ckptr:
             ckptr.save(tmp / PARAMS_DIR, pure)
             ckptr.wait_until_finished()
         doc = {
@@ -245,6 +245,20 @@ def save_model(directory, cfg, params, metadata: dict | None = None, *, overwrit
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return directory
+
+
+def _this_process_only() -> dict:
+    """Orbax options of a save that this process alone makes (in a multi-process run, process 0's exports):
+    it waits at no barrier of the other processes."""
+    import jax
+
+    if jax.process_count() == 1:
+        return {}
+    import orbax.checkpoint as ocp
+
+    me = jax.process_index()
+    return {"multiprocessing_options": ocp.options.MultiprocessingOptions(
+        primary_host=me, active_processes={me}, barrier_sync_key_prefix=f"save_model_p{me}")}
 
 
 def _swap_into_place(tmp: Path, directory: Path) -> None:
@@ -266,8 +280,6 @@ def _swap_into_place(tmp: Path, directory: Path) -> None:
 
 
 # ---------------------------------------------------------------------------------------------- load
-
-
 BUILTIN_PREFIX = "builtin:"
 BUILTIN_ROOT = Path(__file__).resolve().parent.parent / "builtin"  # ematch_jax/builtin/<name>/ (package data)
 

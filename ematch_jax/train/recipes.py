@@ -8,7 +8,6 @@ Presets (:data:`RECIPES`, :func:`get_recipe`):
   start it from stage 1 with ``--init-from`` (a model directory, e.g. ``WORKDIR/export/last``).
 - ``tiny``: the tiny model on small crops; learns visibly within minutes on a 2-core CPU on
   synthetic data (OneCycle over exactly ``steps``).
-
 - ``synthetic-cpu``: the tiny model trained for about an hour and a half on a 2-core CPU on DSEC-like
   synthetic data (``ematch-jax synth``'s defaults at 240x320); full-width crops, so the stereo head's
   global 1-D matcher sees the whole rows it is evaluated on. ``experiments/train_builtin.py`` runs it
@@ -45,7 +44,7 @@ SEED_MAX = 2**31 - 1
 RESUME_SAFE_FIELDS = frozenset(
     {"workdir", "data", "cache_dir", "log_every", "val_every", "val_max_samples", "keep_last", "ckpt_every",
      "prefetch", "progress", "multihost", "num_devices", "export", "tensorboard", "compile_cache",
-     "ckpt_async", "ops"}
+     "ckpt_async", "ops", "coordinator_timeout"}
 )
 
 
@@ -305,7 +304,9 @@ class TrainConfig:
       runs that get paused, e.g. SIGSTOPped, longer than Orbax's 300 s wait), ``val_every``
       (0 = never), ``val_max_samples``, ``progress`` (tqdm bar), ``tensorboard``.
     - devices: ``num_devices`` (None = all), ``sharding`` (rule of ``train.sharding.PARAM_RULES``),
-      ``multihost``, ``compile_cache`` (persistent XLA cache folder; ``""`` disables, ``None`` = default).
+      ``multihost``, ``coordinator_timeout`` (seconds a multi-process run's process may take to join the
+      cluster before it exits with a one-line message), ``compile_cache`` (persistent XLA cache folder;
+      ``""`` disables, ``None`` = default).
     """
 
     mode: str = "flow"
@@ -345,6 +346,7 @@ class TrainConfig:
     num_devices: int | None = None
     sharding: str = "replicated"
     multihost: bool = False
+    coordinator_timeout: int = 300
     compile_cache: str | None = None
     ops: str = "auto"
 
@@ -463,6 +465,7 @@ FIELD_RULES: dict[str, _Rule] = {
     "num_devices": _int(1, optional=True, note="null = all"),
     "sharding": _Choice(("replicated", "fsdp"), registry=_sharding_rules),
     "multihost": _Bool(),
+    "coordinator_timeout": _int(1, note="seconds to join a multi-process cluster"),
     "compile_cache": _Str(optional=True, note="'' = off, null = the default folder"),
     "ops": _Choice(OPS_CHOICES),
 }

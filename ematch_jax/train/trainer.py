@@ -7,8 +7,9 @@ of ``(seed, step)``), so a run killed at any moment and resumed reaches the same
 ``S`` as an uninterrupted one (bitwise on the same machine and device count). A changed setting that
 would alter the computation (model, optimiser, data, batch, ...; see ``recipes.RESUME_SAFE_FIELDS``
 for those that may change) is refused with a clear error. While a training runs, it holds the workdir's
-lock (``.lock``, :class:`~ematch_jax.train.checkpointing.WorkdirLock`): a second one started there fails
-at once with ``'<workdir>: workdir in use by PID N'`` and writes nothing.
+lock (``.lock``, :class:`~ematch_jax.train.checkpointing.WorkdirLock`; in a multi-process run process 0
+holds it for all): a second one started there fails at once with ``'<workdir>: workdir in use by PID N'``
+and writes nothing. Multi-process runs (``multihost``): see :mod:`ematch_jax.train.sharding`.
 
 Modes: ``flow``, ``disparity``, ``unified`` (each step = one flow update then one disparity update,
 one shared optimiser, the learning-rate schedule advancing once per step as in the release).
@@ -173,7 +174,9 @@ def _host(tree):
         return jax.device_get(tree)
     from jax.experimental import multihost_utils
 
-    return jax.tree.map(lambda x: np.asarray(multihost_utils.process_allgather(x, tiled=True)), tree)
+    # replicated arrays are read from a local copy; others gathered (collective: every process calls this)
+    return jax.tree.map(lambda x: np.asarray(x.addressable_data(0)) if x.is_fully_replicated
+                        else np.asarray(multihost_utils.process_allgather(x, tiled=True)), tree)
 
 
 # ------------------------------------------------------------------------------------------ data
@@ -189,14 +192,37 @@ def default_data(cfg: TrainConfig, task: str, split: str):
     return cls(cfg.data, split, bins=cfg.bins, cache_dir=cfg.cache_dir)
 
 
-def make_loader(dataset, cfg: TrainConfig, task: str, batch_size: int, seed: int):
-    """``Loader`` over ``dataset`` (an object that already has ``iterate`` and ``batch`` is used as is)."""
+def make_loader(dataset, cfg: TrainConfig, task: str, batch_size: int, seed: int, rows=None):
+    """``Loader`` over ``dataset`` of global batches of ``batch_size``; ``rows`` (a ``range``, default
+    all): the rows of each this process loads (``sharding.process_rows``), each drawn and augmented as
+    it would be in the whole batch. An object that already has ``iterate`` and ``batch`` is used as is
+    (in a multi-process run its batches must be this process's rows)."""
     if hasattr(dataset, "iterate") and hasattr(dataset, "batch"):
         return dataset
     from ematch_jax.data.loader import Loader
 
-    return Loader(dataset, batch_size=batch_size, task=task, crop_size=cfg.crop, augment=cfg.augment, seed=seed,
-                  shuffle=True, prefetch=cfg.prefetch)
+    kw = dict(batch_size=batch_size, task=task, crop_size=cfg.crop, augment=cfg.augment, seed=seed,
+              shuffle=True, prefetch=cfg.prefetch)
+    if rows is None or len(rows) == batch_size:
+        return Loader(dataset, **kw)
+    return _rows_loader(Loader)(dataset, rows=rows, **kw)
+
+
+def _rows_loader(loader_cls):
+    """A subclass of ``loader_cls`` whose ``batch(step)`` holds only the rows ``rows`` of the global batch."""
+
+    class RowsLoader(loader_cls):
+        def __init__(self, dataset, *, rows, **kw):
+            super().__init__(dataset, **kw)
+            self.rows = range(rows.start, rows.stop)
+
+        def batch(self, step):
+            from ematch_jax.data.loader import collate
+
+            idx = self.indices(step)
+            return collate([self.sample(step, slot, int(idx[slot])) for slot in self.rows])
+
+    return RowsLoader
 
 
 def resolve_losses(cfg: TrainConfig, losses=None) -> tuple[TrainConfig, dict]:
@@ -364,10 +390,10 @@ def train(
         raise UserFacingError("no --workdir given")
     from ematch_jax.train.sharding import maybe_initialize_distributed
 
-    maybe_initialize_distributed(cfg.multihost)
+    maybe_initialize_distributed(cfg.multihost, cfg.coordinator_timeout)
     setup_compile_cache(cfg.compile_cache)
 
-    from contextlib import ExitStack, nullcontext
+    from contextlib import ExitStack
 
     from ematch_jax.train import sharding as sh
     from ematch_jax.train.checkpointing import WorkdirLock
@@ -375,8 +401,16 @@ def train(
     main = sh.is_main_process()
     workdir = Path(cfg.workdir).absolute()
     workdir.mkdir(parents=True, exist_ok=True)
-    # one training per workdir: locked before anything is written there, released on every way out
-    with (WorkdirLock(workdir) if main else nullcontext()), ExitStack() as cleanup:
+    # one training per workdir: locked (by process 0 of a multi-process run) before anything is written
+    # there, released on every way out (the lock's exit comes last)
+    with ExitStack() as cleanup:
+        failure = None
+        if main:
+            try:
+                cleanup.enter_context(WorkdirLock(workdir))
+            except UserFacingError as e:
+                failure = e
+        sh.share_failure(failure)  # the other processes stop too, with process 0's message
         return _train_locked(cfg, loss_choice, workdir, main, cleanup, data_fn=data_fn, apply_fn=apply_fn,
                              init_fn=init_fn, stop_after=stop_after, ops=ops)
 
@@ -419,7 +453,13 @@ def _train_locked(cfg: TrainConfig, loss_choice: dict, workdir: Path, main: bool
     missing_heads = [t for t in cfg.tasks if t not in model_cfg.tasks]
     if missing_heads:
         raise UserFacingError(f"model.tasks={list(model_cfg.tasks)} lacks the trained task(s) {missing_heads}")
-    existed = check_or_write_config(workdir, cfg, model_cfg) if main else True
+    existed, failure = True, None
+    if main:
+        try:
+            existed = check_or_write_config(workdir, cfg, model_cfg)
+        except UserFacingError as e:
+            failure = e
+    sh.share_failure(failure)
     data_fn = data_fn or default_data
 
     # ---- model, optimiser, state
@@ -445,7 +485,7 @@ def _train_locked(cfg: TrainConfig, loss_choice: dict, workdir: Path, main: bool
     )
     tx = make_optimizer(schedule, weight_decay=cfg.weight_decay, grad_clip=cfg.grad_clip)
     mesh = sh.make_mesh(cfg.num_devices)
-    local_bs = sh.local_batch_size(cfg.batch_size, mesh)
+    rows = sh.process_rows(cfg.batch_size, mesh)  # this process's rows of every global batch
     ckpts = TrainCheckpoints(workdir, keep_last=cfg.keep_last, async_save=cfg.ckpt_async)
     cleanup.push(_closer(ckpts))
     log = MetricsLog(workdir, tensorboard=cfg.tensorboard, enabled=main)
@@ -492,8 +532,8 @@ def _train_locked(cfg: TrainConfig, loss_choice: dict, workdir: Path, main: bool
         ds = data_fn(cfg, task, "train")
         if hasattr(ds, "__len__") and len(ds) == 0:
             raise DataError(f"{cfg.data}: no {task} training samples")
-        seed = cfg.seed + 7919 * i + 104729 * jax.process_index()
-        loaders[task] = make_loader(ds, cfg, task, local_bs, seed)
+        seed = cfg.seed + 7919 * i  # the same on every process: each loads its rows of the same global batch
+        loaders[task] = make_loader(ds, cfg, task, cfg.batch_size, seed, rows=rows)
         if cfg.val_every > 0:
             try:
                 vs = data_fn(cfg, task, "val")
@@ -562,6 +602,9 @@ def _train_locked(cfg: TrainConfig, loss_choice: dict, workdir: Path, main: bool
                 host[t] = _batch_arrays(b, t)
             batch = sh.put_batch(host[cfg.tasks[0]], mesh) if len(cfg.tasks) == 1 else {
                 t: sh.put_batch(host[t], mesh) for t in cfg.tasks}
+            if step == start and jax.process_count() > 1:
+                jitted.lower(state, batch, rng_for(step)).compile()  # the call below reuses it
+                sh.barrier("first step compiled")  # the step's first collective then finds every process there
             state, metrics = jitted(state, batch, rng_for(step))
             if step == start:
                 jax.block_until_ready(metrics)
@@ -629,10 +672,12 @@ def _train_locked(cfg: TrainConfig, loss_choice: dict, workdir: Path, main: bool
     ckpts.close()
     timing["checkpoint"] += time.perf_counter() - t0
     elapsed = time.perf_counter() - t_loop
-    if step >= cfg.steps and main:
+    if step >= cfg.steps:
         show_stage(bar, bar_desc, "exporting")
-        host_params = _host(state.params)
-        exports["last"] = str(export_model(workdir, "last", model_cfg, host_params, _export_meta(cfg, step, last_val)))
+        host_params = _host(state.params)  # on every process: a gather across processes is collective
+        if main:
+            about = _export_meta(cfg, step, last_val)
+            exports["last"] = str(export_model(workdir, "last", model_cfg, host_params, about))
     show_stage(bar, bar_desc)
     bar.close()
     log.close()
