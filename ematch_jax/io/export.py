@@ -101,6 +101,30 @@ def write_exported(path, exported, contract: dict, *, metadata: dict | None = No
     return path
 
 
+def read_contract(path: Path, what: str) -> dict:
+    """The contract ``PATH.json`` beside an exported ``what`` (one-line :class:`DataError` when missing or bad)."""
+    side = path.with_name(path.name + ".json")
+    try:
+        return json.loads(side.read_text())
+    except FileNotFoundError:
+        raise DataError(f"{side}: the contract beside the {what} is missing") from None
+    except ValueError as e:
+        raise DataError(f"{side}: unreadable contract ({e})") from None
+
+
+def check_inputs(path: Path, contract: dict, v0, v1) -> list[np.ndarray]:
+    """``v0, v1`` as float32 arrays of the contract's input shape, or a :class:`DataError` naming ``path``."""
+    want = tuple(contract["inputs"]["v0"])
+    out = []
+    for name, v in (("v0", v0), ("v1", v1)):
+        v = np.asarray(v)
+        if v.shape != want or v.dtype.kind != "f":
+            raise DataError(f"{path}: {name} must be float {want} ({contract['inputs']['layout']}), "
+                            f"got {v.dtype} {v.shape}")
+        out.append(v.astype(np.float32, copy=False))
+    return out
+
+
 def load_exported(path):
     """``fn(v0, v1) -> np.ndarray`` running the artefact ``path`` (written by :func:`write_exported`), inputs
     checked against its contract (shape and dtype; float arrays are converted to float32)."""
@@ -109,28 +133,13 @@ def load_exported(path):
     path = Path(path)
     if not path.is_file():
         raise DataError(f"{path}: no such exported network")
-    side = path.with_name(path.name + ".json")
-    try:
-        contract = json.loads(side.read_text())
-    except FileNotFoundError:
-        raise DataError(f"{side}: the contract beside the exported network is missing") from None
-    except ValueError as e:
-        raise DataError(f"{side}: unreadable contract ({e})") from None
+    contract = read_contract(path, "exported network")
     try:
         exported = jax.export.deserialize(bytearray(path.read_bytes()))
     except Exception as e:  # noqa: BLE001 - any decoding failure is a bad file
         raise DataError(f"{path}: not a jax.export artefact ({type(e).__name__}: {e})") from None
-    want = tuple(contract["inputs"]["v0"])
-
     def run(v0, v1) -> np.ndarray:
-        arrays = []
-        for name, v in (("v0", v0), ("v1", v1)):
-            v = np.asarray(v)
-            if v.shape != want or v.dtype.kind != "f":
-                raise DataError(f"{path}: {name} must be float {want} ({contract['inputs']['layout']}), "
-                                f"got {v.dtype} {v.shape}")
-            arrays.append(v.astype(np.float32, copy=False))
-        return np.asarray(exported.call(*arrays))
+        return np.asarray(exported.call(*check_inputs(path, contract, v0, v1)))
 
     run.contract = contract
     return run

@@ -19,7 +19,6 @@ runs it::
 from __future__ import annotations
 
 import contextlib
-import json
 import logging
 from pathlib import Path
 
@@ -266,32 +265,20 @@ def load_onnx(path, *, providers=None):
         import onnxruntime  # noqa: F401
     except ImportError as e:
         raise ImportError(f"running an ONNX model needs onnxruntime (pip install 'ematch-jax[onnx]'): {e}") from None
+    from ematch_jax.io.export import check_inputs, read_contract
+
     path = Path(path)
     if not path.is_file():
         raise DataError(f"{path}: no such ONNX model")
-    side = path.with_name(path.name + ".json")
-    try:
-        contract = json.loads(side.read_text())
-    except FileNotFoundError:
-        raise DataError(f"{side}: the contract beside the ONNX model is missing") from None
-    except ValueError as e:
-        raise DataError(f"{side}: unreadable contract ({e})") from None
+    contract = read_contract(path, "ONNX model")
     try:
         session = _session(path, providers)
     except Exception as e:  # noqa: BLE001 - any decoding failure is a bad file
         raise DataError(f"{path}: not an ONNX model onnxruntime loads ({type(e).__name__}: {e})") from None
-    want = tuple(contract["inputs"]["v0"])
     names = contract.get("onnx_names", {}).get("inputs", ["v0", "v1"])
 
     def run(v0, v1) -> np.ndarray:
-        feed = {}
-        for name, key, v in zip(names, ("v0", "v1"), (v0, v1)):
-            v = np.asarray(v)
-            if v.shape != want or v.dtype.kind != "f":
-                raise DataError(f"{path}: {key} must be float {want} ({contract['inputs']['layout']}), "
-                                f"got {v.dtype} {v.shape}")
-            feed[name] = v.astype(np.float32, copy=False)
-        return session.run(None, feed)[0]
+        return session.run(None, dict(zip(names, check_inputs(path, contract, v0, v1))))[0]
 
     run.contract = contract
     run.session = session
