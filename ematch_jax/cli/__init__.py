@@ -64,7 +64,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         for attr in OUTPUT_ARGUMENTS:  # before any computing: a run must not end on an unwritable output
             if getattr(args, attr, None):
-                check_writable(getattr(args, attr), "workdir" if attr == "workdir" else "output")
+                path = getattr(args, attr)
+                check_output(path, output_kind(name, attr, args), "workdir" if attr == "workdir" else "output")
+                if name == "export" and attr == "out":  # its contract beside it
+                    check_output(f"{path}.json", "file", "contract")
         return int(module.run(args) or 0)
     except UserFacingError as e:  # clear message, no traceback
         print(f"ematch-jax {name}: error: {e}", file=sys.stderr)
@@ -77,10 +80,23 @@ def main(argv: list[str] | None = None) -> int:
         return 1
 
 
-#: the arguments that name what a command writes (each command's ``--out``, ``synth``'s folder, ``--workdir``)
-OUTPUT_ARGUMENTS = ("out", "out_dir", "workdir")
+#: the arguments that name what a command writes (each command's ``--out``, ``synth``'s folder, ``--workdir``,
+#: ``check-submission --json``)
+OUTPUT_ARGUMENTS = ("out", "out_dir", "workdir", "json")
+
+#: commands whose ``--out`` is one file (the others' outputs are folders)
+_FILE_OUTPUTS = ("eval", "export", "show-voxels", "check-submission")
+
+
+def output_kind(name: str, attr: str, args) -> str:
+    """``'file'`` or ``'folder'``: what the output argument ``attr`` of command ``name`` names."""
+    if name == "predict" and attr == "out":
+        return "file" if getattr(args, "voxels", None) else "folder"
+    if name == "submit" and attr == "out":
+        return "file" if str(args.out).lower().endswith(".zip") else "folder"
+    return "file" if name in _FILE_OUTPUTS and attr in ("out", "json") else "folder"
 
 
 from ematch_jax.errors import UserFacingError  # noqa: E402
-from ematch_jax.io.files import check_writable, os_error_line  # noqa: E402
+from ematch_jax.io.files import check_output, os_error_line  # noqa: E402
 from ematch_jax.kernels.host_memory import keep_freed_memory  # noqa: E402

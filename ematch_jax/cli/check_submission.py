@@ -26,10 +26,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import json
-    import os
-    from pathlib import Path
-
     from ematch_jax.eval.submission import check_submission, expected_size, format_report
 
     if (args.height is None) != (args.width is None):
@@ -40,14 +36,12 @@ def run(args: argparse.Namespace) -> int:
     report = check_submission(args.path, args.data, args.task, size=size, progress=not args.quiet)
     print(format_report(report, max_listed=args.max_listed))
     if args.json:
-        out = Path(args.json)
-        out.parent.mkdir(parents=True, exist_ok=True)
+        from ematch_jax.io.files import write_json_atomic
+
         doc = {
             "path": report.path, "task": report.task, "ok": report.ok, "size": list(report.size),
             "files_checked": report.files_checked, "counts": report.counts(),
             "problems": [vars(p) for p in report.problems], "warnings": [vars(p) for p in report.warnings],
         }
-        tmp = out.with_name(out.name + ".tmp")
-        tmp.write_text(json.dumps(doc, indent=2))
-        os.replace(tmp, out)
+        write_json_atomic(args.json, doc)
     return 0 if report.ok else 1

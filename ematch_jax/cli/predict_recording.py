@@ -20,6 +20,7 @@ The colour scale is the running maximum of the frames' 99th-percentile flow magn
 """
 from __future__ import annotations
 
+import errno
 import re
 import time
 from pathlib import Path
@@ -121,22 +122,39 @@ class _Outputs:
     ``frames/``, the video and ``summary.json`` (see the module docstring)."""
 
     def __init__(self, out_dir: Path, task: str, n: int, h: int, w: int, *, attrs: dict, pictures: bool,
-                 video_fps: float | None, progress: bool):
+                 video_fps: float | None, progress: bool, shown_dir: Path | None = None):
+        import os
+
         import h5py
 
-        from ematch_jax.io.files import temporary_beside
+        from ematch_jax.io.files import check_free_space, temporary_beside
 
         self.out_dir, self.task, self.n, self.pictures = out_dir, task, n, pictures
+        self.shown_dir = out_dir if shown_dir is None else shown_dir  # where the outputs end up (out_dir: staging)
         out_dir.mkdir(parents=True, exist_ok=True)
         self.path = out_dir / f"{task}.h5"
         self.tmp = temporary_beside(self.path)
-        self.file = h5py.File(self.tmp, "w")
         shape = (n, h, w, 2) if task == "flow" else (n, h, w)
+        size = h5_bytes(shape)
+        check_free_space(self.shown_dir / self.path.name, size, f"{task}.h5")
+        self.file = h5py.File(self.tmp, "w")
+        # reserve the file's blocks now: HDF5 does not survive a write that fails for want of space (it ends the
+        # process with a segmentation fault), so it must never meet a full disk; a full disk now is a clean OSError
+        fd = os.open(self.tmp, os.O_WRONLY)
+        try:
+            os.posix_fallocate(fd, 0, size)
+        except OSError as e:
+            if e.errno not in (errno.EOPNOTSUPP, errno.EINVAL, errno.ENOSYS):
+                self.file.close()
+                raise OSError(e.errno, os.strerror(e.errno), str(self.shown_dir / self.path.name)) from None
+        finally:
+            os.close(fd)
         self.pred = self.file.create_dataset(task, shape, np.float32, chunks=(1,) + shape[1:])
         self.times = {k: self.file.create_dataset(k, (n,), np.int64) for k in
                       (("t_from_us", "t_to_us") if task == "flow" else ("t_us",))}
         self.score = self.file.create_dataset("flow_warp_score", (n,), np.float64) if task == "flow" else None
         self.file.attrs.update(attrs)
+        self.video = None
         self.video = _Video(out_dir, fps=video_fps, num_frames=n, name=task) if video_fps else None
         self.scores: list = []
         self.scale = 1.0
@@ -182,18 +200,15 @@ class _Outputs:
         os.replace(self.tmp, self.path)
         video = self.video.close() if self.video is not None else None
         self.video = None
-        if self.pictures:  # an earlier, longer run's frames beyond this run's last
-            for stale in (self.out_dir / "frames").glob("*.png"):
-                if stale.stem.isdigit() and int(stale.stem) >= self.n:
-                    stale.unlink()
-        return {self.task: str(self.path), "video": str(video) if video else None,
-                "frames": str(self.out_dir / "frames") if self.pictures else None}
+        shown = self.shown_dir
+        return {self.task: str(shown / self.path.name), "video": str(shown / video.name) if video else None,
+                "frames": str(shown / "frames") if self.pictures else None}
 
     def close(self) -> None:
         """Release everything; after an error the partial files go (an earlier run's complete ones stay)."""
         if self.bar is not None:
             self.bar.close()
-        if self.file.id.valid:
+        if getattr(self, "file", None) is not None and self.file.id.valid:
             self.file.close()
         self.tmp.unlink(missing_ok=True)
         if self.video is not None:
@@ -204,6 +219,18 @@ class _Outputs:
         steady = time.perf_counter() - self.first if self.first is not None else seconds
         return {"seconds": round(seconds, 3),
                 "frames_per_second_after_compile": round(max(self.n - 1, 1) / max(steady, 1e-9), 3)}
+
+
+def h5_bytes(shape) -> int:
+    """An upper bound of the bytes of a ``<task>.h5`` holding float32 predictions of ``shape`` (one chunk per
+    frame, its index, the times and scores)."""
+    n = int(shape[0])
+    return int(np.prod(shape)) * 4 + n * (3 * 8 + 256) + (1 << 16)
+
+
+#: what a recording run writes into its folder (an earlier run's folder holding only these is replaced whole)
+RECORDING_OUTPUTS = ("flow.h5", "disparity.h5", "frames", "flow.mp4", "flow.gif", "disparity.mp4", "disparity.gif",
+                     "summary.json")
 
 
 def _sensor_size(args):
@@ -217,15 +244,26 @@ def _sensor_size(args):
 
 def run_recording(args) -> int:
     """``predict --recording``: flow (or, with ``--recording-right`` and ``--calibration``, disparity)."""
+    from ematch_jax.io.files import StagedFolder
+
     out_dir = Path(args.out)
     if out_dir.suffix:
         raise UserFacingError(f"--out {out_dir}: with --recording, --out is a folder ({args.task}.h5, frames/, video)")
-    if args.task == "disparity" or args.recording_right or args.calibration:
-        return run_stereo(args, out_dir)
-    return run_flow(args, out_dir)
+    # everything is written into a staging folder beside --out and swapped in whole when complete: a rerun never
+    # mixes two runs' files, and a run that fails leaves an earlier run's folder as it was
+    staged = StagedFolder(out_dir, owned=RECORDING_OUTPUTS, what="--recording output folder")
+    try:
+        if args.task == "disparity" or args.recording_right or args.calibration:
+            rc = run_stereo(args, out_dir, staged.stage)
+        else:
+            rc = run_flow(args, out_dir, staged.stage)
+        staged.commit()
+    finally:
+        staged.discard()
+    return rc
 
 
-def run_flow(args, out_dir: Path) -> int:
+def run_flow(args, out_dir: Path, stage: Path | None = None) -> int:
     from ematch_jax.cli.options import ops_from_args
     from ematch_jax.data.dsec import voxelize_events
     from ematch_jax.data.recordings import open_recording
@@ -254,7 +292,7 @@ def run_flow(args, out_dir: Path) -> int:
                 yield events, voxelize_events(events, bins=bins, height=h, width=w)
 
         n = grid.num_pairs
-        outputs = _Outputs(out_dir, "flow", n, h, w, pictures=not args.no_pictures,
+        outputs = _Outputs(stage or out_dir, "flow", n, h, w, pictures=not args.no_pictures, shown_dir=out_dir,
                            video_fps=None if args.no_video else 1e6 / every, progress=not args.no_progress,
                            attrs={"recording": str(args.recording), "checkpoint": str(args.checkpoint),
                                   "dt_us": dt, "every_us": every, "score": DEFINITION})
@@ -273,7 +311,7 @@ def run_flow(args, out_dir: Path) -> int:
         "checkpoint": str(args.checkpoint), "checkpoint_parameters": predictor.fingerprint(),
         "ops": predictor.model.ops.describe(), "outputs": written,
     }
-    write_json_atomic(out_dir / "summary.json", summary)
+    write_json_atomic((stage or out_dir) / "summary.json", summary)
     fws = summary["flow_warp_score"]["mean"]
     print(f"predict: {n} flows of {w}x{h} from {args.recording} -> {out_dir} in {summary['seconds']:.1f} s "
           f"({summary['frames_per_second_after_compile']} frames/s after compiling); flow-warp score mean "
@@ -291,7 +329,7 @@ def _rectified(events: dict, rmap: np.ndarray, rect_size: tuple[int, int], where
     return {"x": xr[keep], "y": yr[keep], "t": events["t"][keep], "p": events["p"][keep]}
 
 
-def run_stereo(args, out_dir: Path) -> int:
+def run_stereo(args, out_dir: Path, stage: Path | None = None) -> int:
     """Disparity of a stereo rig: ``--recording`` (left) and ``--recording-right``, rectified with the maps of
     ``--calibration``; one disparity per window ``[s, s + dt)``, ``s = t0, t0 + every, ...``."""
     from ematch_jax.cli.options import ops_from_args
@@ -329,7 +367,7 @@ def run_stereo(args, out_dir: Path) -> int:
         if "disparity" not in predictor.tasks:
             raise UserFacingError(f"{args.checkpoint}: this model has no disparity head")
         bins, batch = int(predictor.cfg.bins), args.batch_size or 4
-        outputs = _Outputs(out_dir, "disparity", n, h, w, pictures=not args.no_pictures,
+        outputs = _Outputs(stage or out_dir, "disparity", n, h, w, pictures=not args.no_pictures, shown_dir=out_dir,
                            video_fps=None if args.no_video else 1e6 / every, progress=not args.no_progress,
                            attrs={"recording": str(args.recording), "recording_right": str(args.recording_right),
                                   "calibration": str(args.calibration), "checkpoint": str(args.checkpoint),
@@ -358,7 +396,7 @@ def run_stereo(args, out_dir: Path) -> int:
                "dt_us": dt, "every_us": every, "frames": n, **outputs.timing(), "batch": batch,
                "checkpoint": str(args.checkpoint), "checkpoint_parameters": predictor.fingerprint(),
                "ops": predictor.model.ops.describe(), "outputs": written}
-    write_json_atomic(out_dir / "summary.json", summary)
+    write_json_atomic((stage or out_dir) / "summary.json", summary)
     print(f"predict: {n} disparities of {w}x{h} from {args.recording} + {args.recording_right} -> {out_dir} in "
           f"{summary['seconds']:.1f} s")
     return 0

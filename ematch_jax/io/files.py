@@ -9,8 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["check_writable", "jsonable", "os_error_line", "shape_mismatch", "temporary_beside", "tree_fingerprint",
-           "write_json_atomic"]
+__all__ = ["StagedFolder", "check_output", "check_writable", "jsonable", "os_error_line", "shape_mismatch",
+           "temporary_beside", "tree_fingerprint", "write_json_atomic"]
 
 #: errors of writing that a user fixes outside the program (a full disk, a read-only or foreign folder)
 WRITE_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPERM}
@@ -101,17 +101,118 @@ def check_writable(path, what: str = "output") -> None:
                               f"({free} bytes free)")
 
 
+#: how libraries that do not raise an ``OSError`` report these errnos in their messages (Orbax / TensorStore:
+#: ``ValueError: RESOURCE_EXHAUSTED: ... No space left on device``; HDF5: ``errno = 28``)
+_ERRNO_TEXT = {errno.ENOSPC: "no space left on device", errno.EDQUOT: "disk quota exceeded",
+               errno.EROFS: "read-only file system", errno.EACCES: "permission denied"}
+
+
+def _errno_in_text(text: str) -> int | None:
+    low = text.lower()
+    for code, words in _ERRNO_TEXT.items():
+        if words in low or f"errno = {code}," in low or f"[errno {code}]" in low:
+            return code
+    return None
+
+
 def os_error_line(e: BaseException) -> str | None:
-    """``"<path>: <reason>"`` for a full disk, read-only file system or denied permission anywhere in ``e``'s
-    chain of causes (libraries often wrap the ``OSError``), else None."""
+    """``"<path>: <reason>"`` (one line) for a full disk, read-only file system or denied permission anywhere in
+    ``e``'s chain of causes (libraries often wrap the ``OSError``, or only say it in their message, as Orbax's
+    ``ValueError: RESOURCE_EXHAUSTED ... No space left on device`` does), else None."""
     seen = set()
     while e is not None and id(e) not in seen:
         seen.add(id(e))
         if isinstance(e, OSError) and e.errno in WRITE_ERRNOS:
-            where = e.filename or "output"
-            return f"{where}: {(e.strerror or os.strerror(e.errno)).lower()}"
+            where = e.filename or _path_in_text(str(e)) or "output"
+            return f"{where}: {os.strerror(e.errno).lower()}"
+        if isinstance(e, (OSError, ValueError, RuntimeError)):
+            code = _errno_in_text(str(e))
+            if code is not None:
+                return f"{_path_in_text(str(e)) or 'output'}: {os.strerror(code).lower()}"
         e = e.__cause__ or e.__context__
     return None
+
+
+def _path_in_text(text: str) -> str | None:
+    """The first quoted absolute or relative file path in a library's error message (HDF5's ``filename = '...'``,
+    TensorStore's ``"file:///..."``), else None."""
+    import re
+
+    m = re.search(r"filename = '([^']+)'|\"file://([^\"]+)\"|'(/[^']+)'|\"(/[^\"]+)\"", text)
+    return next((g for g in m.groups() if g), None) if m else None
+
+
+def check_output(path, kind: str, what: str = "output") -> Path:
+    """Check an output path before any work: ``kind`` ``'file'`` (an existing folder there is refused) or
+    ``'folder'`` (an existing file there is refused), then :func:`check_writable`. One-line
+    ``UserFacingError`` naming the path; returns ``Path(path)``."""
+    from ematch_jax.errors import UserFacingError
+
+    path = Path(path)
+    if kind == "file" and path.is_dir():
+        raise UserFacingError(f"{path}: is a folder; the {what} is a file (give a file name)")
+    if kind == "folder" and path.exists() and not path.is_dir():
+        raise UserFacingError(f"{path}: is a file; the {what} is a folder (give a new or existing folder)")
+    check_writable(path, what)
+    return path
+
+
+def check_free_space(path, need_bytes: int, what: str = "output") -> None:
+    """One-line ``UserFacingError`` when the file system of ``path`` (or its nearest existing ancestor) has
+    less than ``need_bytes`` (plus a megabyte) free: run before work whose output size is known."""
+    from ematch_jax.errors import UserFacingError
+
+    target = Path(path).absolute()
+    while not target.exists():
+        target = target.parent
+    try:
+        free = shutil.disk_usage(target).free
+    except OSError:
+        return
+    if free < need_bytes + _MIN_FREE_BYTES:
+        raise UserFacingError(f"{path}: the {what} needs {need_bytes / 1e6:.1f} MB, but the device of {target} has "
+                              f"{free / 1e6:.1f} MB free")
+
+
+class StagedFolder:
+    """An output folder written whole or not at all: work in ``stage`` (a hidden folder beside ``path``),
+    then :meth:`commit` swaps it in (an earlier ``path`` is replaced whole) or :meth:`discard` removes it.
+    ``owned``: names an earlier ``path`` may hold (an earlier run's outputs); a non-empty ``path`` holding
+    anything else is refused at once (one-line ``UserFacingError``), so a swap never deletes a user's files."""
+
+    def __init__(self, path, *, owned: tuple[str, ...] = (), what: str = "output folder"):
+        from ematch_jax.errors import UserFacingError
+
+        self.path = Path(path)
+        check_output(self.path, "folder", what)
+        if self.path.is_dir() and owned:
+            foreign = sorted(p.name for p in self.path.iterdir() if p.name not in owned and not p.name.startswith("."))
+            if foreign:
+                raise UserFacingError(f"{self.path}: the {what} holds files this command does not write "
+                                      f"({', '.join(foreign[:5])}{', ...' if len(foreign) > 5 else ''}); choose a new "
+                                      f"or empty folder")
+        self.stage = self.path.with_name(f".{self.path.name}.staging-{os.getpid()}")
+        shutil.rmtree(self.stage, ignore_errors=True)
+        self.stage.mkdir(parents=True)
+
+    def commit(self) -> Path:
+        old = None
+        if self.path.exists():
+            old = self.path.with_name(f".{self.path.name}.old-{os.getpid()}")
+            shutil.rmtree(old, ignore_errors=True)
+            os.replace(self.path, old)
+        try:
+            os.replace(self.stage, self.path)
+        except BaseException:
+            if old is not None:
+                os.replace(old, self.path)
+            raise
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+        return self.path
+
+    def discard(self) -> None:
+        shutil.rmtree(self.stage, ignore_errors=True)
 
 
 def shape_mismatch(expected: dict, got: dict, *, limit: int = 6) -> str | None:

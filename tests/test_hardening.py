@@ -1,0 +1,178 @@
+"""Issue 28, hardening round 2: each bad input or fault of the newer surfaces (outputs, recordings, the exported
+loaders, synth and train settings, calibration, a full disk) is the right result or one error line naming the
+file and the problem."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ematch_jax.cli import main
+from ematch_jax.errors import DataError, UserFacingError
+
+SW, SH = 64, 48  # the recordings' sensor: small, so that a run is a few seconds
+
+
+def one_error_line(capsys, *fragments) -> str:
+    """The single stderr line of a failed command, holding every fragment."""
+    err = [line for line in capsys.readouterr().err.strip().splitlines() if line.strip()]
+    assert len(err) == 1, err
+    for f in fragments:
+        assert f in err[0], err[0]
+    return err[0]
+
+
+def small_recording(path: Path, seconds: float = 0.3, n: int = 4000, seed: int = 0) -> Path:
+    rng = np.random.default_rng(seed)
+    t = np.sort(rng.integers(0, int(seconds * 1e6), n)).astype(np.int64)
+    np.savez(path, t=t, x=rng.integers(0, SW, n), y=rng.integers(0, SH, n), p=rng.integers(0, 2, n))
+    return path
+
+
+def predict_recording_argv(model, rec, out, *extra):
+    return ["predict", "--checkpoint", str(model), "--task", "flow", "--recording", str(rec), "--sensor-size",
+            f"{SW}x{SH}", "--dt", "50ms", "--out", str(out), "--no-progress", *extra]
+
+
+# ------------------------------------------------------------------------- (a) existing paths as outputs
+def _output_cases(tmp: Path):
+    folder, file = tmp / "a_folder", tmp / "a_file.npz"
+    nope = str(tmp / "no_model")
+    return {
+        "predict --voxels, --out a folder": (["predict", "--checkpoint", nope, "--task", "flow", "--voxels", "v.npz",
+                                             "--out", str(folder)], "is a folder"),
+        "predict --recording, --out a file": (["predict", "--checkpoint", nope, "--task", "flow", "--recording", "r.npz",
+                                              "--out", str(file)], "is a file"),
+        "predict --data, --out a file": (["predict", "--checkpoint", nope, "--task", "flow", "--data", str(tmp),
+                                         "--out", str(file)], "is a file"),
+        "export --out a folder": (["export", "--checkpoint", nope, "--task", "flow", "--height", "8", "--width", "8",
+                                   "--out", str(folder)], "is a folder"),
+        "export, its contract a folder": (["export", "--checkpoint", nope, "--task", "flow", "--height", "8", "--width",
+                                           "8", "--out", str(folder / "keep")], "is a folder"),
+        "eval --out a folder": (["eval", "--checkpoint", nope, "--data", str(tmp), "--split", "val", "--task", "flow",
+                                 "--out", str(folder)], "is a folder"),
+        "check-submission --json a folder": (["check-submission", str(tmp), "--data", str(tmp), "--task", "flow",
+                                              "--json", str(folder)], "is a folder"),
+        "synth into a file": (["synth", str(file)], "is a file"),
+        "train --workdir a file": (["train", "--data", str(tmp), "--task", "flow", "--workdir", str(file)], "is a file"),
+    }
+
+
+@pytest.mark.parametrize("case", list(_output_cases(Path("/nonexistent"))))
+def test_existing_path_of_the_wrong_kind_as_output_is_refused_before_the_work(case, tmp_path, capsys):
+    (tmp_path / "a_folder").mkdir()
+    (tmp_path / "a_folder" / "keep.txt").write_text("mine")
+    (tmp_path / "a_file.npz").write_text("mine")
+    (tmp_path / "a_folder" / "keep.json").mkdir()  # export --out a_folder/keep: its contract keep.json is a folder
+    argv, what = _output_cases(tmp_path)[case]
+    assert main(argv) == 1
+    one_error_line(capsys, what)
+    assert (tmp_path / "a_file.npz").read_text() == "mine" and (tmp_path / "a_folder" / "keep.txt").read_text() == "mine"
+    assert not [p for p in tmp_path.rglob("*") if "tmp" in p.name], "a temporary file was left behind"
+
+
+def test_check_submission_json_is_written_atomically(tmp_path, monkeypatch):
+    """The report goes through write_json_atomic: no ``X.tmp`` beside it, even when the rename fails."""
+    import ematch_jax.cli.check_submission as cs
+    import ematch_jax.eval.submission as sub
+
+    report = type("R", (), {"path": "p", "task": "flow", "ok": True, "size": (4, 4), "files_checked": 0,
+                            "problems": [], "warnings": [], "counts": lambda self: {}})()
+    monkeypatch.setattr(sub, "check_submission", lambda *a, **k: report)
+    monkeypatch.setattr(sub, "format_report", lambda *a, **k: "ok")
+    out = tmp_path / "r.json"
+    assert main(["check-submission", str(tmp_path), "--data", str(tmp_path), "--task", "flow", "--json", str(out),
+                 "--height", "4", "--width", "4"]) == 0
+    assert json.loads(out.read_text())["ok"] is True
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["r.json"]
+    assert cs.run  # the module still imports
+
+
+# ------------------------------------------- (b) predict --recording: staged, swapped in whole, or refused
+def test_recording_rerun_replaces_the_whole_output_and_a_failed_run_leaves_it(tiny_model_dir, cached_predictors,
+                                                                              tmp_path, capsys, monkeypatch):
+    import ematch_jax.eval.warp_score as ws
+
+    rec = small_recording(tmp_path / "rec.npz")
+    out = tmp_path / "out"
+    assert main(predict_recording_argv(tiny_model_dir, rec, out)) == 0  # 4 flows, frames, a video
+    first = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    assert len([p for p in first if p.parts[0] == "frames"]) == 4
+    capsys.readouterr()
+
+    calls = {"n": 0}
+    real = ws.flow_warp_score
+
+    def fails_at_the_third(*a, **k):
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise DataError("an error in the third frame")
+        return real(*a, **k)
+
+    monkeypatch.setattr(ws, "flow_warp_score", fails_at_the_third)
+    assert main(predict_recording_argv(tiny_model_dir, rec, out, "--dt", "20ms")) == 1  # would write 14 frames
+    one_error_line(capsys, "an error in the third frame")
+    assert {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()} == first  # as it was
+    monkeypatch.setattr(ws, "flow_warp_score", real)
+
+    assert main(predict_recording_argv(tiny_model_dir, rec, out, "--no-pictures", "--no-video")) == 0
+    assert sorted(p.name for p in out.iterdir()) == ["flow.h5", "summary.json"]  # no earlier frames or video
+    assert json.loads((out / "summary.json").read_text())["outputs"]["flow"] == str(out / "flow.h5")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out", "rec.npz"]  # nothing staged is left
+
+    foreign = tmp_path / "mine"
+    foreign.mkdir()
+    (foreign / "notes.txt").write_text("mine")
+    assert main(predict_recording_argv(tiny_model_dir, rec, foreign)) == 1
+    one_error_line(capsys, "notes.txt", "choose a new or empty folder")
+    assert sorted(p.name for p in foreign.iterdir()) == ["notes.txt"]
+
+
+# ------------------------------------------------------------------------------ (i) a full disk
+@pytest.fixture
+def small_fs(tmp_path):
+    """A folder on a tmpfs of the given size (KiB): needs root and mount; else the test is skipped saying so."""
+    mounted = []
+
+    def make(kib: int) -> Path:
+        if os.geteuid() != 0:
+            pytest.skip("a full-disk test needs a small file system: mount -t tmpfs needs root")
+        where = tmp_path / f"fs{len(mounted)}"
+        where.mkdir()
+        r = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={kib}k", "tmpfs", str(where)], capture_output=True,
+                           text=True)
+        if r.returncode:
+            pytest.skip(f"cannot mount a tmpfs here: {r.stderr.strip()}")
+        mounted.append(where)
+        return where
+
+    yield make
+    for where in mounted:
+        subprocess.run(["umount", "-l", str(where)], capture_output=True)
+
+
+def test_disk_full_during_predict_recording_is_one_line_and_leaves_nothing(tiny_model_dir, cached_predictors,
+                                                                           tmp_path, small_fs, capsys, monkeypatch):
+    """flow.h5's space is reserved before the work (HDF5 meeting a full disk ends the process with a segmentation
+    fault); the frames then fill the disk: one line, nothing staged left, an earlier output as it was."""
+    from ematch_jax.io import files
+
+    monkeypatch.setattr(files, "_MIN_FREE_BYTES", 0)
+    fs = small_fs(300)
+    rec = small_recording(tmp_path / "rec.npz", seconds=0.5, n=20000)
+    out = fs / "out"
+    out.mkdir()
+    (out / "summary.json").write_text('{"earlier": true}')
+    # 49 flows of 64x48: flow.h5 (1.2 MB) does not fit 300 KiB: refused before any work
+    assert main(predict_recording_argv(tiny_model_dir, rec, out, "--dt", "10ms")) == 1
+    one_error_line(capsys, "flow.h5 needs", "MB free")
+    # 9 flows (221 KB) fit; their frames and video do not
+    assert main(predict_recording_argv(tiny_model_dir, rec, out, "--dt", "50ms")) == 1
+    one_error_line(capsys, "no space left on device")
+    assert sorted(p.name for p in fs.iterdir()) == ["out"]
+    assert sorted(p.name for p in out.iterdir()) == ["summary.json"]
+    assert json.loads((out / "summary.json").read_text()) == {"earlier": True}
