@@ -4,6 +4,7 @@ file and the problem."""
 from __future__ import annotations
 
 import json
+import re
 import os
 import subprocess
 from pathlib import Path
@@ -176,3 +177,123 @@ def test_disk_full_during_predict_recording_is_one_line_and_leaves_nothing(tiny_
     assert sorted(p.name for p in fs.iterdir()) == ["out"]
     assert sorted(p.name for p in out.iterdir()) == ["summary.json"]
     assert json.loads((out / "summary.json").read_text()) == {"earlier": True}
+
+
+# ------------------------------------------------ (c) one validation of recordings' contents, for every format
+def _events(n=3000, seed=1, seconds=0.3):
+    rng = np.random.default_rng(seed)
+    return {"t": np.sort(rng.integers(0, int(seconds * 1e6), n)).astype(np.int64), "x": rng.integers(0, SW, n),
+            "y": rng.integers(0, SH, n), "p": rng.integers(0, 2, n)}
+
+
+def _write(kind: str, folder: Path, ev: dict, t_offset: int = 1_000_000) -> Path:
+    if kind == "csv":
+        path = folder / "rec.csv"
+        path.write_text("t,x,y,p\n" + "".join(f"{t},{x},{y},{p}\n" for t, x, y, p in
+                                              zip(ev["t"], ev["x"], ev["y"], ev["p"])))
+    elif kind == "npz":
+        path = folder / "rec.npz"
+        np.savez(path, **ev)
+    else:
+        from ematch_jax.data.synth import write_events_h5
+
+        path = folder / "events.h5"
+        write_events_h5(path, ev["x"], ev["y"], ev["t"], ev["p"], t_offset)
+    return path
+
+
+@pytest.mark.parametrize("kind", ["csv", "npz", "dsec-h5"])
+def test_an_event_outside_the_sensor_is_an_error_in_every_format(kind, tmp_path):
+    from ematch_jax.data.recordings import open_recording
+
+    ev = _events()
+    ev["x"][1000] = 60000
+    with pytest.raises(DataError, match=rf"\(60000, \d+\) lies outside the {SW}x{SH} sensor"):
+        with open_recording(_write(kind, tmp_path, ev), sensor_size=(SW, SH)) as rec:
+            for _ in rec.windows(50_000):
+                pass
+
+
+@pytest.mark.parametrize("kind", ["csv", "npz"])
+def test_a_sensor_size_inferred_from_an_outlier_is_refused(kind, tmp_path):
+    from ematch_jax.data.recordings import open_recording
+
+    ev = _events()
+    ev["x"][5], ev["y"][5] = 65535, 65535
+    with open_recording(_write(kind, tmp_path, ev)) as rec:
+        with pytest.raises(DataError, match=r"\(65535, 65535\) would make a 65536x65536 sensor.*--sensor-size"):
+            rec.sensor_size
+
+
+def test_a_reversed_events_h5_is_unsorted_not_empty(tmp_path):
+    from ematch_jax.data.recordings import open_recording
+
+    import h5py
+
+    path = _write("dsec-h5", tmp_path, _events())
+    with h5py.File(path, "r+") as f:  # the writer refuses unsorted times: reverse them in place
+        f["events/t"][:] = f["events/t"][()][::-1]
+    with pytest.raises(DataError, match=r"events.h5: 'events/t' is not sorted"):
+        open_recording(path, sensor_size=(SW, SH))
+
+
+@pytest.mark.parametrize("case", ["folder named x.csv", "CSV named .raw", "CSV named .dat"])
+def test_misleading_recording_messages(case, tmp_path):
+    from ematch_jax.data.recordings import open_recording
+
+    if case == "folder named x.csv":
+        path = tmp_path / "x.csv"
+        path.mkdir()
+        want = "is a folder, not a recording file"
+    else:
+        path = _write("csv", tmp_path, _events(n=50)).rename(tmp_path / f"rec{case[-4:]}")
+        want = "a text file (it starts with 't,x,y,p'), not a Prophesee"
+    with pytest.raises(DataError, match=re.escape(want)):
+        open_recording(path)
+
+
+def test_an_outlier_time_plans_too_many_windows_and_stops_at_once(tmp_path, capsys):
+    """One event at t = 10^12 us would plan 10 million windows: refused before the model is even read."""
+    ev = _events()
+    ev["t"][-1] = 10**12
+    rec = _write("csv", tmp_path, ev)
+    assert main(predict_recording_argv(tmp_path / "no_model", rec, tmp_path / "out")) == 1
+    one_error_line(capsys, "rec.csv", "plans 19999999 windows", "more than its 3000 events", "--t0/--t1",
+                   "a larger --every")
+    assert not (tmp_path / "out").exists() and not list(tmp_path.glob(".out*"))
+
+
+def test_a_window_lag_beyond_memory_stops_at_once(tiny_model_dir, tmp_path, capsys):
+    rec = _write("npz", tmp_path, _events(n=30000))
+    argv = predict_recording_argv(tiny_model_dir, rec, tmp_path / "out", "--dt", "100ms", "--every", "10us",
+                                  "--sensor-size", "640x480")
+    assert main(argv) == 1
+    one_error_line(capsys, "holds 10000 windows of 640x480 in memory", "use a larger --every")
+
+
+# ---------------------------------- (d) DSEC events.h5 in predict --recording: its folder's size, its clock
+def test_predict_recording_on_a_dsec_events_h5(tiny_model_dir, cached_predictors, tmp_path, capsys):
+    """The size and rectification come from the rectify_map.h5 beside events.h5, --t0/--t1 are on the file's
+    clock (as documented), and so are the outputs' times; without the map and --sensor-size it is refused."""
+    import h5py
+
+    from ematch_jax.data.synth import write_rectify_map_h5
+
+    folder = tmp_path / "events" / "left"
+    folder.mkdir(parents=True)
+    h5 = _write("dsec-h5", folder, _events(n=6000), t_offset=5_000_000_000)
+    out = tmp_path / "out"
+    argv = ["predict", "--checkpoint", str(tiny_model_dir), "--task", "flow", "--recording", str(h5), "--dt", "50ms",
+            "--t0", "0", "--t1", "200000", "--out", str(out), "--no-progress", "--no-video", "--no-pictures"]
+    assert main(argv) == 1
+    one_error_line(capsys, "events.h5: a DSEC events.h5 does not hold its sensor size", "rectify_map.h5")
+    yy, xx = np.mgrid[0:SH, 0:SW].astype(np.float32)
+    write_rectify_map_h5(folder / "rectify_map.h5", np.stack([xx, yy], -1))
+    assert main(argv) == 0
+    assert f"3 flows of {SW}x{SH}" in capsys.readouterr().out
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["sensor_size"] == [SW, SH] and summary["rectify_map"] == str(folder / "rectify_map.h5")
+    assert (summary["t0_us"], summary["t1_us"], summary["t_offset_us"]) == (0, 200_000, 5_000_000_000)
+    with h5py.File(out / "flow.h5") as f:
+        assert list(f["t_from_us"][()]) == [50_000, 100_000, 150_000]
+        assert np.isfinite(f["flow_warp_score"][()]).all()  # the windows hold events (not the gt clock's empty ones)

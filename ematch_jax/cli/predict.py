@@ -58,12 +58,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
     g = parser.add_argument_group("recording mode (flow across a whole recording: ematch_jax.cli.predict_recording)")
     g.add_argument("--recording", metavar="FILE", help="a recording: EVT 2.0/3.0 .raw, .aedat4, .es, .dat, CSV "
-                   "t,x,y,p, .npz or DSEC events.h5 (--t0/--t1 bound it, microseconds of the file's clock)")
+                   "t,x,y,p, .npz or DSEC events.h5 (its size and rectification from the rectify_map.h5 beside it); "
+                   "--t0/--t1 bound it, microseconds of the file's clock (disparity of two DSEC events.h5: the "
+                   "ground-truth clock they share)")
     g.add_argument("--dt", default="100ms", metavar="DURATION", help="window length (default 100ms; us, ms or s)")
     g.add_argument("--every", metavar="DURATION", help="one flow every DURATION (default: --dt; --dt must be a "
                    "whole multiple of it)")
     g.add_argument("--sensor-size", metavar="WxH", help="sensor size for files without one in their header (CSV, "
-                   ".npz); default: from the header, else the largest coordinates + 1")
+                   ".npz, a DSEC events.h5 without its rectify_map.h5); default: from the header, else the largest "
+                   "coordinates + 1")
     g.add_argument("--recording-right", metavar="FILE", help="disparity: the right camera's recording of a stereo rig")
     g.add_argument("--calibration", metavar="YAML", help="disparity: the rig's DSEC cam_to_cam.yaml or OpenCV stereo "
                    "YAML (K1, D1, K2, D2, R1, R2, P1, P2, image_size); events are rectified with it")

@@ -263,10 +263,75 @@ def run_recording(args) -> int:
     return rc
 
 
+#: planned windows accepted whatever the recording's number of events (above it, more windows than events is absurd)
+PLAN_FREE_WINDOWS = 10_000
+
+
+def check_plan(rec, num_windows: int, t0: int, t1: int, dt: int, every: int, offset: int = 0) -> None:
+    """Stop at once when the plan is absurd: more windows than the recording has events (an outlier time, a tiny
+    --every), saying how to bound it."""
+    if num_windows <= PLAN_FREE_WINDOWS:
+        return
+    n = int(rec.num_events)
+    if num_windows > n:
+        raise UserFacingError(
+            f"{rec.path}: [{t0 - offset}, {t1 - offset}) us (the recording's last event is at "
+            f"{rec.t_end_us - 1 - offset} us) plans {num_windows} windows of {dt} us every {every} us, more than "
+            f"its {n} events (an outlier timestamp?); bound the run with --t0/--t1 or a larger --every")
+
+
+def memory_bytes() -> int:
+    """This machine's physical memory (bytes), or 64 GiB where it cannot be read."""
+    import os
+
+    try:
+        return int(os.sysconf("SC_PAGE_SIZE")) * int(os.sysconf("SC_PHYS_PAGES"))
+    except (ValueError, OSError, AttributeError):
+        return 64 << 30
+
+
+def check_lag_memory(where, grid, h: int, w: int, bins: int, *, batch: int) -> None:
+    """Stop at once when the windows a flow spans (``dt / every`` of them are held, each its voxels and
+    features) cannot fit in half of the memory."""
+    per_window = h * w * bins * 4 * 3  # voxels, padded voxels and (at most as large) features
+    need = (grid.lag + batch) * per_window
+    budget = memory_bytes() // 2
+    if need > budget:
+        raise UserFacingError(
+            f"{where}: --dt {grid.dt_us} us with --every {grid.every_us} us holds {grid.lag} windows of {w}x{h} in "
+            f"memory at once (about {need / 2**30:.1f} GiB, more than half of this machine's "
+            f"{2 * budget / 2**30:.0f} GiB); use a larger --every or a shorter --dt")
+
+
+def _open_flow_recording(args):
+    """The recording of ``predict --recording`` (flow); a DSEC ``events.h5`` with the ``rectify_map.h5`` beside it
+    (its size and rectification), else with ``--sensor-size``, else refused (it holds no sensor size)."""
+    from ematch_jax.data.recordings import detect_format, open_recording
+
+    size = _sensor_size(args)
+    rmap = None
+    if detect_format(args.recording) == "h5":
+        beside = Path(args.recording).with_name("rectify_map.h5")
+        if beside.is_file():
+            from ematch_jax.data.events_h5 import read_rectify_map
+
+            rmap = read_rectify_map(beside)
+            map_size = (rmap.shape[1], rmap.shape[0])
+            if size is not None and tuple(size) != map_size:
+                raise UserFacingError(f"--sensor-size {size[0]}x{size[1]}: the rectify map beside {args.recording} "
+                                      f"({beside}) is {map_size[0]}x{map_size[1]}")
+            size = None
+        elif size is None:
+            raise UserFacingError(f"{args.recording}: a DSEC events.h5 does not hold its sensor size: put its "
+                                  f"rectify_map.h5 beside it (as DSEC does) or give --sensor-size WxH")
+    rec = open_recording(args.recording, sensor_size=size, rectify_map=rmap)
+    rec.rectify_map_path = Path(args.recording).with_name("rectify_map.h5") if rmap is not None else None
+    return rec
+
+
 def run_flow(args, out_dir: Path, stage: Path | None = None) -> int:
     from ematch_jax.cli.options import ops_from_args
     from ematch_jax.data.dsec import voxelize_events
-    from ematch_jax.data.recordings import open_recording
     from ematch_jax.eval.predictor import Predictor
     from ematch_jax.eval.stream import StreamPredictor, WindowGrid
     from ematch_jax.eval.warp_score import DEFINITION, flow_warp_score, json_score, summarize_scores
@@ -274,16 +339,21 @@ def run_flow(args, out_dir: Path, stage: Path | None = None) -> int:
 
     dt = parse_duration_us(args.dt, "--dt")
     every = parse_duration_us(args.every, "--every") if args.every else dt
-    rec = open_recording(args.recording, sensor_size=_sensor_size(args))
+    rec = _open_flow_recording(args)
     with rec:
-        t0 = rec.t_start_us if args.t0 is None else int(args.t0)
-        t1 = rec.t_end_us if args.t1 is None else int(args.t1)
+        # --t0/--t1 are on the file's clock; a DSEC events.h5 gives times on the ground-truth clock (file time +
+        # t_offset), so they are moved onto it, and the outputs' times moved back
+        offset = int(getattr(rec, "t_offset_us", 0))
+        t0 = rec.t_start_us if args.t0 is None else int(args.t0) + offset
+        t1 = rec.t_end_us if args.t1 is None else int(args.t1) + offset
         grid = WindowGrid(t0, t1, dt, every)
         if grid.num_pairs < 1:
-            raise UserFacingError(f"{args.recording}: [{t0}, {t1}) us holds {grid.num_windows} window(s) of {dt} us "
-                                  f"every {every} us; a flow needs {grid.lag + 1}")
+            raise UserFacingError(f"{args.recording}: [{t0 - offset}, {t1 - offset}) us holds {grid.num_windows} "
+                                  f"window(s) of {dt} us every {every} us; a flow needs {grid.lag + 1}")
+        check_plan(rec, grid.num_windows, t0, t1, dt, every, offset)
         predictor = Predictor.from_checkpoint(args.checkpoint, x64=args.x64, ops=ops_from_args(args))
         bins, (w, h) = int(predictor.cfg.bins), rec.sensor_size
+        check_lag_memory(args.recording, grid, h, w, bins, batch=args.batch_size or 4)
         stream = StreamPredictor(predictor, batch=args.batch_size or 4, reuse=not args.no_reuse)
 
         def windows():
@@ -299,13 +369,17 @@ def run_flow(args, out_dir: Path, stage: Path | None = None) -> int:
         try:
             for k, frame in enumerate(stream.run(grid, windows())):
                 s = flow_warp_score(frame.events, frame.flow, t_ref_us=frame.t_from_us, flow_dt_us=dt)
-                outputs.add(k, {"t_from_us": frame.t_from_us, "t_to_us": frame.t_to_us}, frame.flow, frame.voxels, s)
+                outputs.add(k, {"t_from_us": frame.t_from_us - offset, "t_to_us": frame.t_to_us - offset}, frame.flow,
+                            frame.voxels, s)
             written = outputs.finish()
         finally:
             outputs.close()
     summary = {
         "recording": str(args.recording), "format": rec.format, "sensor_size": [w, h],
-        "t0_us": t0, "t1_us": t1, "dt_us": dt, "every_us": every, "frames": n, **outputs.timing(),
+        **({"t_offset_us": offset, "rectify_map": str(rec.rectify_map_path) if rec.rectify_map_path else None,
+            "clock": "the file's (events/t); add t_offset_us for DSEC's ground-truth clock"}
+           if rec.format == "dsec-h5" else {}),
+        "t0_us": t0 - offset, "t1_us": t1 - offset, "dt_us": dt, "every_us": every, "frames": n, **outputs.timing(),
         "feature_reuse": stream.reuse, "batch": stream.batch,
         "flow_warp_score": {**summarize_scores([json_score(s) for s in outputs.scores]), "definition": DEFINITION},
         "checkpoint": str(args.checkpoint), "checkpoint_parameters": predictor.fingerprint(),
@@ -363,6 +437,7 @@ def run_stereo(args, out_dir: Path, stage: Path | None = None) -> int:
         n = max(0, (t1 - t0 - dt) // every + 1)
         if n < 1:
             raise UserFacingError(f"{args.recording}: the two recordings share no {dt} us window in [{t0}, {t1}) us")
+        check_plan(recs["left"], n, t0, t1, dt, every)
         predictor = Predictor.from_checkpoint(args.checkpoint, x64=args.x64, ops=ops_from_args(args))
         if "disparity" not in predictor.tasks:
             raise UserFacingError(f"{args.checkpoint}: this model has no disparity head")

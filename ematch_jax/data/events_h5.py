@@ -151,6 +151,9 @@ class EventSlicer:
                 if missing_filter(f[key]):
                     raise read_error(self.path, f, key, e) from None
             raise DataError(f"{self.path}: corrupt event file ({e})") from None
+        if self._t_last_file < self._t_first_file:
+            raise DataError(f"{self.path}: 'events/t' is not sorted (the last event, at {self._t_last_file} us, is "
+                            f"before the first, at {self._t_first_file} us)")
         if self.ms_to_idx.size == 0 or np.any(np.diff(self.ms_to_idx) < 0) or self.ms_to_idx[-1] > self.num_events:
             raise DataError(f"{self.path}: 'ms_to_idx' is empty, not monotonic or points past the "
                             f"{self.num_events} events")

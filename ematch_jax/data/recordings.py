@@ -592,8 +592,17 @@ class _StreamRecording(Recording):
     def sensor_size(self) -> tuple[int, int]:
         if self._size is None:
             _, _, x_max, y_max, _ = self._scan()
+            if max(x_max, y_max) >= MAX_INFERRED_SIDE:
+                raise DataError(f"{self.path}: the largest coordinates ({x_max}, {y_max}) would make a "
+                                f"{x_max + 1}x{y_max + 1} sensor, larger than any event camera (an outlier?); give "
+                                f"the sensor size (--sensor-size WxH) and events outside it are reported")
             self._size = (x_max + 1, y_max + 1)
         return self._size
+
+    @property
+    def num_events(self) -> int:
+        """The number of events (one decoding pass the first time it is asked)."""
+        return self._scan()[4]
 
     @property
     def t_start_us(self) -> int:
@@ -645,6 +654,15 @@ class _DsecRecording(Recording):
         return self._size
 
     @property
+    def num_events(self) -> int:
+        return self._slicer.num_events
+
+    @property
+    def t_offset_us(self) -> int:
+        """``t_offset``: file time + ``t_offset`` = the times this recording gives (DSEC's ground-truth clock)."""
+        return self._slicer.t_offset
+
+    @property
     def t_start_us(self) -> int:
         return self._slicer.t_first_us
 
@@ -656,17 +674,42 @@ class _DsecRecording(Recording):
         t0, t1 = self._window(self.path, t0_us, t1_us)
         if t1 <= self.t_start_us or t0 >= self.t_end_us or t0 == t1:
             return _as_events([])
-        return self._slicer.read(t0, t1, rectify=self._rectify)
+        ev = self._slicer.read(t0, t1, rectify=self._rectify)
+        if not self._rectify and ev["x"].size:  # the streamed formats' check: an event outside the sensor is an error
+            w, h = self._size
+            bad = np.flatnonzero((ev["x"] >= w) | (ev["y"] >= h))
+            if bad.size:
+                k = int(bad[0])
+                raise DataError(f"{self.path}: the event at {int(ev['t'][k]) - self.t_offset_us} us (file time) at "
+                                f"({int(ev['x'][k])}, {int(ev['y'][k])}) lies outside the {w}x{h} sensor")
+        return ev
 
     def close(self) -> None:
         self._slicer.close()
 
 
+#: the largest sensor side inferred from the coordinates (the largest event cameras are 1280x720 / 1280x960)
+MAX_INFERRED_SIDE = 8192
+
+
 # ------------------------------------------------------------------------------------------- opening
+def _looks_like_text(path: Path) -> bool:
+    """The first kilobyte is printable ASCII lines holding digits (a CSV of events), not binary words."""
+    with open(path, "rb") as f:
+        head = f.read(1024)
+    try:
+        text = head.decode("ascii")
+    except UnicodeDecodeError:
+        return False
+    return all(c.isprintable() or c in "\r\n\t" for c in text) and any(c.isdigit() for c in text)
+
+
 def detect_format(path: str | os.PathLike) -> str:
     """``evt``, ``aedat4``, ``es``, ``dat``, ``csv``, ``npz`` or ``h5``: from the first bytes, else the
     extension; DataError for a missing, empty or unknown file."""
     path = Path(path)
+    if path.is_dir():
+        raise DataError(f"{path}: is a folder, not a recording file")
     if not path.is_file():
         raise DataError(f"{path}: file not found")
     with open(path, "rb") as f:
@@ -677,6 +720,10 @@ def detect_format(path: str | os.PathLike) -> str:
         if head.startswith(magic):
             return kind
     kind = _EXTENSIONS.get(path.suffix.lower())
+    if kind in ("evt", "dat") and not head.startswith(b"%") and _looks_like_text(path):
+        first = head.splitlines()[0].decode()
+        raise DataError(f"{path}: a text file (it starts with {first!r}), not a Prophesee "
+                        f"{path.suffix} recording; a CSV recording must be named .csv or .txt")
     if kind in _MAGIC_OF:
         raise DataError(f"{path}: not a {path.suffix} file (it does not start with {_MAGIC_OF[kind]!r}); "
                         f"truncated or mislabelled?")
