@@ -297,3 +297,72 @@ def test_predict_recording_on_a_dsec_events_h5(tiny_model_dir, cached_predictors
     with h5py.File(out / "flow.h5") as f:
         assert list(f["t_from_us"][()]) == [50_000, 100_000, 150_000]
         assert np.isfinite(f["flow_warp_score"][()]).all()  # the windows hold events (not the gt clock's empty ones)
+
+
+# ------------------------------------------------------------------- (e) the exported artefacts' loaders
+ART_SHAPE = [1, 4, 5, 3]
+
+
+def _artefact(fmt: str, folder: Path) -> Path:
+    """A small artefact of each format (v0 + v1, no model: the loaders' checks are what is tested) and its
+    contract, as the exporters write them."""
+    contract = {"contract_version": 1, "format": fmt, "task": "flow",
+                "inputs": {"v0": ART_SHAPE, "v1": ART_SHAPE, "dtype": "float32", "layout": "NHWC"},
+                "output": {"shape": ART_SHAPE, "dtype": "float32"}}
+    if fmt == "jaxexport":
+        import jax
+
+        from ematch_jax.io.export import write_exported
+
+        spec = jax.ShapeDtypeStruct(tuple(ART_SHAPE), np.float32)
+        exported = jax.export.export(jax.jit(lambda a, b: a + b), platforms=("cpu",))(spec, spec)
+        return write_exported(folder / "m.jaxexport", exported, contract)
+    from conftest import need_package
+
+    onnx = need_package("onnx", "onnx")
+    need_package("onnxruntime", "onnxruntime")
+    from onnx import TensorProto, helper
+
+    from ematch_jax.io.files import write_json_atomic
+
+    io = [helper.make_tensor_value_info(n, TensorProto.FLOAT, ART_SHAPE) for n in ("v0", "v1", "flow")]
+    graph = helper.make_graph([helper.make_node("Add", ["v0", "v1"], ["flow"])], "g", io[:2], io[2:])
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 8
+    path = folder / "m.onnx"
+    onnx.save(model, str(path))
+    write_json_atomic(folder / "m.onnx.json", {**contract, "onnx_names": {"inputs": ["v0", "v1"], "output": "flow"}})
+    return path
+
+
+def _load(fmt, path):
+    from ematch_jax.io.export import load_exported
+    from ematch_jax.io.onnx_export import load_onnx
+
+    return (load_exported if fmt == "jaxexport" else load_onnx)(path)
+
+
+@pytest.mark.parametrize("fmt", ["jaxexport", "onnx"])
+def test_exported_loaders_refuse_non_finite_inputs(fmt, tmp_path):
+    fn = _load(fmt, _artefact(fmt, tmp_path))
+    v = np.ones(ART_SHAPE, np.float32)
+    np.testing.assert_array_equal(fn(v, v), 2 * v)
+    bad = v.copy()
+    bad[0, 1, 2, 0] = np.nan
+    with pytest.raises(DataError, match=r"m\.(jaxexport|onnx): v1 holds 1 non-finite values"):
+        fn(v, bad)
+
+
+@pytest.mark.parametrize("fmt", ["jaxexport", "onnx"])
+@pytest.mark.parametrize("contract,message", [
+    ([], "the contract is a JSON list, expected an object with 'inputs'"),
+    ({"task": "flow"}, "the contract has no 'inputs' object"),
+    ({"inputs": {"v0": [1, 4, 5], "v1": [1, 4, 5]}}, "inputs.v0 is [1, 4, 5], expected [batch, height, width, bins]"),
+    ({"inputs": {"v0": [1, 8, 8, 3], "v1": [1, 8, 8, 3], "layout": "NHWC"}},
+     "claims v0 [1, 8, 8, 3], but the artefact takes [1, 4, 5, 3]; the contract does not belong to it"),
+])
+def test_exported_loaders_refuse_a_malformed_contract(fmt, contract, message, tmp_path):
+    path = _artefact(fmt, tmp_path)
+    path.with_name(path.name + ".json").write_text(json.dumps(contract))
+    with pytest.raises(DataError, match=re.escape(message)):
+        _load(fmt, path)

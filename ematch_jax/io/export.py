@@ -105,11 +105,37 @@ def read_contract(path: Path, what: str) -> dict:
     """The contract ``PATH.json`` beside an exported ``what`` (one-line :class:`DataError` when missing or bad)."""
     side = path.with_name(path.name + ".json")
     try:
-        return json.loads(side.read_text())
+        contract = json.loads(side.read_text())
     except FileNotFoundError:
         raise DataError(f"{side}: the contract beside the {what} is missing") from None
-    except ValueError as e:
+    except IsADirectoryError:
+        raise DataError(f"{side}: is a folder, not the contract (JSON) of the {what}") from None
+    except (ValueError, OSError) as e:
         raise DataError(f"{side}: unreadable contract ({e})") from None
+    if not isinstance(contract, dict):
+        raise DataError(f"{side}: the contract is a JSON {type(contract).__name__}, expected an object with 'inputs'")
+    inputs = contract.get("inputs")
+    if not isinstance(inputs, dict):
+        raise DataError(f"{side}: the contract has no 'inputs' object (v0 and v1: [batch, height, width, bins])")
+    shapes = [inputs.get(k) for k in ("v0", "v1")]
+    for k, shape in zip(("v0", "v1"), shapes):
+        if not (isinstance(shape, list) and len(shape) == 4
+                and all(isinstance(d, int) and not isinstance(d, bool) and d >= 1 for d in shape)):
+            raise DataError(f"{side}: the contract's inputs.{k} is {shape!r}, expected [batch, height, width, bins] "
+                            f"(positive integers)")
+    if shapes[0] != shapes[1]:
+        raise DataError(f"{side}: the contract's inputs v0 {shapes[0]} and v1 {shapes[1]} differ")
+    return contract
+
+
+def check_artefact_shapes(path: Path, contract: dict, shapes) -> None:
+    """The artefact's own input shapes (``None`` dims unknown) must be the contract's, else a :class:`DataError`."""
+    want = tuple(contract["inputs"]["v0"])
+    for name, got in zip(("v0", "v1"), shapes):
+        got = tuple(got)
+        if len(got) != len(want) or any(g is not None and isinstance(g, int) and g != w for g, w in zip(got, want)):
+            raise DataError(f"{path}: the contract beside it claims {name} {list(want)}, but the artefact takes "
+                            f"{list(got)}; the contract does not belong to it")
 
 
 def check_inputs(path: Path, contract: dict, v0, v1) -> list[np.ndarray]:
@@ -121,7 +147,11 @@ def check_inputs(path: Path, contract: dict, v0, v1) -> list[np.ndarray]:
         if v.shape != want or v.dtype.kind != "f":
             raise DataError(f"{path}: {name} must be float {want} ({contract['inputs']['layout']}), "
                             f"got {v.dtype} {v.shape}")
-        out.append(v.astype(np.float32, copy=False))
+        v = v.astype(np.float32, copy=False)
+        bad = int(v.size - np.count_nonzero(np.isfinite(v)))
+        if bad:  # as Predictor refuses them: the network would answer NaN everywhere (or fail inside a Gather)
+            raise DataError(f"{path}: {name} holds {bad} non-finite values (NaN or inf)")
+        out.append(v)
     return out
 
 
@@ -138,6 +168,8 @@ def load_exported(path):
         exported = jax.export.deserialize(bytearray(path.read_bytes()))
     except Exception as e:  # noqa: BLE001 - any decoding failure is a bad file
         raise DataError(f"{path}: not a jax.export artefact ({type(e).__name__}: {e})") from None
+    check_artefact_shapes(path, contract, [a.shape for a in exported.in_avals])
+
     def run(v0, v1) -> np.ndarray:
         return np.asarray(exported.call(*check_inputs(path, contract, v0, v1)))
 

@@ -275,7 +275,15 @@ def load_onnx(path, *, providers=None):
         session = _session(path, providers)
     except Exception as e:  # noqa: BLE001 - any decoding failure is a bad file
         raise DataError(f"{path}: not an ONNX model onnxruntime loads ({type(e).__name__}: {e})") from None
-    names = contract.get("onnx_names", {}).get("inputs", ["v0", "v1"])
+    onnx_names = contract.get("onnx_names")
+    names = onnx_names.get("inputs", ["v0", "v1"]) if isinstance(onnx_names, dict) else ["v0", "v1"]
+    from ematch_jax.io.export import check_artefact_shapes
+
+    inputs = {i.name: i.shape for i in session.get_inputs()}
+    if sorted(inputs) != sorted(names):
+        raise DataError(f"{path}: the contract beside it names the inputs {names}, but the model takes "
+                        f"{sorted(inputs)}; the contract does not belong to it")
+    check_artefact_shapes(path, contract, [inputs[n] for n in names])
 
     def run(v0, v1) -> np.ndarray:
         return session.run(None, dict(zip(names, check_inputs(path, contract, v0, v1))))[0]
