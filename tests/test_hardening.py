@@ -366,3 +366,47 @@ def test_exported_loaders_refuse_a_malformed_contract(fmt, contract, message, tm
     path.with_name(path.name + ".json").write_text(json.dumps(contract))
     with pytest.raises(DataError, match=re.escape(message)):
         _load(fmt, path)
+
+
+# ------------------------------------------------------ (f) synth options and train settings, as settings
+@pytest.mark.parametrize("options,message", [
+    (["--duration-s", "nan"], "--duration-s=nan: expected a number in [0.3, 4000]"),
+    (["--render-hz", "0"], "--render-hz=0.0: expected a number in (0, 1000000]"),
+    (["--contrast", "0"], "--contrast=0.0: expected a number in (0, 10]"),
+    (["--noise-rate", "inf"], "--noise-rate=inf: expected a number in [0, 1000]"),
+    (["--height", "100000", "--width", "100000"], "--height=100000: expected an integer in [32, 4096]"),
+])
+def test_synth_options_are_checked_as_settings(options, message, tmp_path, capsys):
+    assert main(["synth", str(tmp_path / "d"), "--sequences", "1", "--test-sequences", "0", "--no-progress",
+                 *options]) == 1
+    assert one_error_line(capsys, message).startswith("ematch-jax synth: error: ")
+    assert not (tmp_path / "d").exists()
+
+
+@pytest.fixture(scope="module")
+def frames_100x130(tmp_path_factory):
+    """synth's data of 100x130 (it writes it without complaint): not a multiple of the model's stride."""
+    root = tmp_path_factory.mktemp("d100") / "data"
+    assert main(["synth", str(root), "--sequences", "2", "--test-sequences", "0", "--height", "100", "--width", "130",
+                 "--duration-s", "0.4", "--no-progress"]) == 0
+    return root
+
+
+def test_train_crop_null_on_frames_off_the_stride_is_one_line(frames_100x130, tmp_path, capsys):
+    work = tmp_path / "w"
+    assert main(["train", "--data", str(frames_100x130), "--task", "flow", "--recipe", "tiny", "--workdir", str(work),
+                 "--set", "crop=null", "--set", "steps=1", "--no-progress"]) == 1
+    one_error_line(capsys, "crop=null: training on whole frames needs sides that are multiples of 32",
+                   "are 100x130", "--set crop=96x128")
+    assert not (work / "config.json").exists()  # a rerun with a crop is not refused as a changed setting
+
+
+@pytest.mark.parametrize("doc", ["[]", '"text"', '{"train": [], "model": {}}'])
+def test_train_workdir_config_of_another_json_shape_is_one_line(doc, frames_100x130, tmp_path, capsys):
+    work = tmp_path / "w"
+    work.mkdir()
+    (work / "config.json").write_text(doc)
+    assert main(["train", "--data", str(frames_100x130), "--task", "flow", "--recipe", "tiny", "--workdir", str(work),
+                 "--set", "steps=1", "--no-progress"]) == 1
+    one_error_line(capsys, "config.json: not a training run's config", "use a new --workdir")
+    assert (work / "config.json").read_text() == doc

@@ -548,3 +548,37 @@ def incompatible_changes(saved: dict, new: dict) -> list[str]:
         if saved.get(k) != new.get(k):
             out.append(f"{k}: {saved.get(k)!r} -> {new.get(k)!r}")
     return out
+
+
+# ------------------------------------------------------------------------------ command-line options
+#: the largest synthetic sensor side (the largest event cameras are 1280x720 / 1280x960; 100000x100000 would
+#: need ~121 GiB)
+SYNTH_MAX_SIDE = 4096
+
+#: ``ematch-jax synth``'s numeric options (argparse ``dest`` -> rule), checked like ``--set`` values
+SYNTH_OPTION_RULES: dict[str, _Rule] = {
+    "sequences": _int(1, 10_000),
+    "test_sequences": _int(0, 10_000),
+    "val_sequences": _int(0, 10_000, optional=True),
+    "seed": _int(0, SEED_MAX),
+    "height": _int(32, SYNTH_MAX_SIDE),
+    "width": _int(32, SYNTH_MAX_SIDE),
+    "duration_s": _Number(0.3, 4000, note="one 100 ms flow pair at least; DSEC's uint32 microseconds at most"),
+    "noise_rate": _Number(0, 1000, optional=True, note="events per pixel per second"),
+    "refractory_us": _Number(0, 1_000_000, optional=True),
+    "contrast": _Number(0, 10, lo_open=True, optional=True, note="a log-intensity threshold"),
+    "distortion": _Number(-1, 1),
+    "render_hz": _Number(0, 1_000_000, lo_open=True, optional=True, note="frames per second"),
+    "workers": _int(0, 1024, note="0 and 1: one process"),
+}
+
+
+def check_options(args, rules: dict[str, _Rule]) -> None:
+    """Check a command's numeric options with the rules ``--set`` uses (finite, in range): a one-line
+    :class:`SettingsError` naming the option (``--duration-s=nan: expected a number in [0.3, 4000] ...``)."""
+    for dest, rule in rules.items():
+        if hasattr(args, dest):
+            try:
+                setattr(args, dest, rule.check("--" + dest.replace("_", "-"), getattr(args, dest)))
+            except SettingsError as e:  # an option left out is the default, not null
+                raise SettingsError(str(e).replace(", or null", ", or left out")) from None

@@ -70,6 +70,11 @@ def check_or_write_config(workdir: Path, cfg: TrainConfig, model_cfg) -> bool:
             saved = json.loads(path.read_text())
         except (OSError, json.JSONDecodeError) as e:
             raise CheckpointError(f"{path}: unreadable ({e}); remove it or use a new --workdir") from None
+        if not (isinstance(saved, dict) and isinstance(saved.get("train", {}), dict)
+                and isinstance(saved.get("model", {}), dict)):
+            kind = type(saved.get("train") if isinstance(saved, dict) else saved).__name__
+            raise CheckpointError(f"{path}: not a training run's config (a JSON {kind} where an object with 'train' and "
+                                  f"'model' belongs); remove it or use a new --workdir")
         diffs = incompatible_changes(saved.get("train", {}), doc["train"])
         if saved.get("model") != doc["model"]:
             diffs.append("model config: " + ", ".join(
@@ -190,6 +195,26 @@ def default_data(cfg: TrainConfig, task: str, split: str):
         raise DataError(f"{cfg.data}: no such data folder")
     cls = dataset_class(task)
     return cls(cfg.data, split, bins=cfg.bins, cache_dir=cfg.cache_dir)
+
+
+def check_whole_frames(dataset, stride: int, where) -> None:
+    """``crop=null`` trains on whole frames: their sides must be multiples of the model's ``stride`` (the model
+    does not pad in training), else a one-line :class:`SettingsError` saying which crop to set."""
+    from ematch_jax.errors import SettingsError
+
+    fs = getattr(dataset, "frame_size", None)
+    if fs is None:
+        return
+    try:
+        h, w = (int(v) for v in fs()[:2])
+    except (OSError, KeyError, IndexError, TypeError, ValueError, AttributeError):
+        return
+    if h % stride or w % stride:
+        fit = (h // stride * stride, w // stride * stride)
+        hint = (f"; set a crop, e.g. --set crop={fit[0]}x{fit[1]}" if min(fit) else
+                f"; the frames are smaller than one stride")
+        raise SettingsError(f"crop=null: training on whole frames needs sides that are multiples of {stride} (the "
+                            f"model's stride), but the frames of {where} are {h}x{w}{hint}")
 
 
 def make_loader(dataset, cfg: TrainConfig, task: str, batch_size: int, seed: int, rows=None):
@@ -453,6 +478,9 @@ def _train_locked(cfg: TrainConfig, loss_choice: dict, workdir: Path, main: bool
     missing_heads = [t for t in cfg.tasks if t not in model_cfg.tasks]
     if missing_heads:
         raise UserFacingError(f"model.tasks={list(model_cfg.tasks)} lacks the trained task(s) {missing_heads}")
+    if cfg.crop is None:  # before config.json is written: a rerun with a crop must not meet a changed setting
+        for task in cfg.tasks:
+            check_whole_frames((data_fn or default_data)(cfg, task, "train"), int(model_cfg.stride), cfg.data)
     existed, failure = True, None
     if main:
         try:
