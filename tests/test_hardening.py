@@ -410,3 +410,17 @@ def test_train_workdir_config_of_another_json_shape_is_one_line(doc, frames_100x
                  "--set", "steps=1", "--no-progress"]) == 1
     one_error_line(capsys, "config.json: not a training run's config", "use a new --workdir")
     assert (work / "config.json").read_text() == doc
+
+
+# ------------------------------------------------------------------------------ (g) misleading messages
+def test_a_splits_file_naming_a_missing_sequence_names_it(frames_100x130, tmp_path):
+    import shutil
+
+    from ematch_jax.data.dsec import list_sequences
+
+    root = tmp_path / "data"
+    shutil.copytree(frames_100x130, root)
+    (root / "ematch_splits.json").write_text(json.dumps({"flow": {"val": ["zurich_city_99"]}}))
+    with pytest.raises(DataError, match=r"ematch_splits.json: the flow validation sequence\(s\) zurich_city_99 are "
+                                        r"not among the flow training sequences .* \(synth_00, synth_01\)"):
+        list_sequences(root, "flow", "val")

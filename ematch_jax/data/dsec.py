@@ -146,6 +146,10 @@ def val_sequences(root, task: str, names: list[str] | None = None) -> list[str]:
                 raise TypeError("not a list of names")
         except (json.JSONDecodeError, KeyError, TypeError, UnicodeDecodeError) as e:
             raise DataError(f'{split_file}: expected {{"{task}": {{"val": [names]}}}} ({e})') from None
+        missing = [v for v in val if v not in set(names)]
+        if val and len(missing) == len(val):  # the split would be empty: say which names are not there
+            raise DataError(f"{split_file}: the {task} validation sequence(s) {', '.join(missing)} are not among the "
+                            f"{task} training sequences of {root} ({', '.join(names) or 'none'})")
         return [n for n in names if n in set(val)]
     if any(n in _KNOWN_TRAIN[task] for n in names):
         return [n for n in names if n in DEFAULT_VAL[task]]
