@@ -424,3 +424,56 @@ def test_a_splits_file_naming_a_missing_sequence_names_it(frames_100x130, tmp_pa
     with pytest.raises(DataError, match=r"ematch_splits.json: the flow validation sequence\(s\) zurich_city_99 are "
                                         r"not among the flow training sequences .* \(synth_00, synth_01\)"):
         list_sequences(root, "flow", "val")
+
+
+# --------------------------------------------------------------------------------- (h) stereo calibration
+def _cam_to_cam(path: Path, *, R_rect0=None, focal=300.0) -> Path:
+    import yaml
+
+    cam = {"camera_matrix": [focal, focal, SW / 2, SH / 2], "resolution": [SW, SH]}
+    path.write_text(yaml.safe_dump({
+        "intrinsics": {"cam0": {**cam, "distortion_coeffs": [0.0] * 4, "distortion_model": "radtan"},
+                       "cam3": {**cam, "distortion_coeffs": [0.0] * 4, "distortion_model": "radtan"},
+                       "camRect0": cam, "camRect3": cam},
+        "extrinsics": {"R_rect0": (np.eye(3) if R_rect0 is None else R_rect0).tolist(),
+                       "R_rect3": np.eye(3).tolist()}}))
+    return path
+
+
+@pytest.mark.parametrize("case,message", [
+    ("zero rotation", "R_rect0 is not a rotation"),
+    ("a reflection", "R_rect0 is not a rotation"),
+    ("focal length 0", "cam0 has focal lengths fx=0, fy=0; they must be positive"),
+    ("malformed OpenCV YAML", "bad.yml: not a readable OpenCV YAML file ("),
+    ("OpenCV YAML with NaN", "K1 holds non-finite values"),
+])
+def test_a_degenerate_or_malformed_calibration_is_one_line(case, message, tmp_path):
+    from conftest import need_cv2
+    from ematch_jax.data.calibration import read_stereo_calibration
+
+    need_cv2()
+    if case == "zero rotation":
+        path = _cam_to_cam(tmp_path / "cam_to_cam.yaml", R_rect0=np.zeros((3, 3)))
+    elif case == "a reflection":
+        path = _cam_to_cam(tmp_path / "cam_to_cam.yaml", R_rect0=np.diag([1.0, 1.0, -1.0]))
+    elif case == "focal length 0":
+        path = _cam_to_cam(tmp_path / "cam_to_cam.yaml", focal=0.0)
+    elif case == "malformed OpenCV YAML":
+        path = tmp_path / "bad.yml"
+        path.write_text("%YAML:1.0\nK1: !!opencv-matrix\n   rows: 3\n   cols: 3\n   dt: d\n   data: [ 1., 0., [\n")
+    else:
+        import cv2
+
+        path = tmp_path / "stereo.yml"
+        fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE)
+        K = np.array([[300, 0, 32], [0, 300, 24], [0, 0, 1.0]])
+        for i in (1, 2):
+            fs.write(f"K{i}", K * (np.nan if i == 1 else 1))
+            fs.write(f"D{i}", np.zeros((1, 5)))
+            fs.write(f"R{i}", np.eye(3))
+            fs.write(f"P{i}", np.c_[K, np.zeros(3)])
+        fs.write("image_size", np.array([SW, SH], np.float64))
+        fs.release()
+    with pytest.raises(DataError, match=re.escape(message)):
+        read_stereo_calibration(path)
+    assert read_stereo_calibration(_cam_to_cam(tmp_path / "good.yaml")).left.size == (SW, SH)

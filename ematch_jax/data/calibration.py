@@ -88,7 +88,14 @@ def _dsec_camera(doc: dict, raw: str, rect: str, rot: str, path: Path) -> Camera
 def _opencv_stereo(path: Path) -> StereoCalibration:
     import cv2
 
-    fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+    try:
+        fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+    except (cv2.error, SystemError) as e:  # a parse error arrives as SystemError wrapping cv2.error
+        cause = e.__cause__ or e.__context__ or e
+        detail = " ".join(str(cause).split())[-200:]
+        raise DataError(f"{path}: not a readable OpenCV YAML file ({detail})") from None
+    if not fs.isOpened():
+        raise DataError(f"{path}: not a readable OpenCV YAML file")
     try:
         def mat(name):
             node = fs.getNode(name)
@@ -111,9 +118,12 @@ def _opencv_stereo(path: Path) -> StereoCalibration:
         cams = [CameraCalibration(K=mat(f"K{i}"), distortion=mat(f"D{i}").reshape(-1), model=model, size=size,
                                   R=mat(f"R{i}").reshape(3, 3), K_rect=mat(f"P{i}")[:3, :3], rect_size=size)
                 for i in (1, 2)]
+    except cv2.error as e:
+        raise DataError(f"{path}: malformed OpenCV stereo file ({' '.join(str(e.err).split())[:200]})") from None
     finally:
         fs.release()
-    return StereoCalibration(cams[0], cams[1], str(path))
+    return _checked(StereoCalibration(cams[0], cams[1], str(path)),
+                    {"left": ("K1", "P1", "R1"), "right": ("K2", "P2", "R2")})
 
 
 def read_stereo_calibration(path) -> StereoCalibration:
@@ -133,8 +143,28 @@ def read_stereo_calibration(path) -> StereoCalibration:
         raise DataError(f"{path}: not a readable YAML file ({str(e).splitlines()[0]})") from None
     if not isinstance(doc, dict):
         raise DataError(f"{path}: expected DSEC's cam_to_cam.yaml (a mapping with intrinsics and extrinsics)")
-    return StereoCalibration(_dsec_camera(doc, "cam0", "camRect0", "R_rect0", path),
-                             _dsec_camera(doc, "cam3", "camRect3", "R_rect3", path), str(path))
+    return _checked(StereoCalibration(_dsec_camera(doc, "cam0", "camRect0", "R_rect0", path),
+                                      _dsec_camera(doc, "cam3", "camRect3", "R_rect3", path), str(path)),
+                    {"left": ("cam0", "camRect0", "R_rect0"), "right": ("cam3", "camRect3", "R_rect3")})
+
+
+def _checked(cal: StereoCalibration, names: dict) -> StereoCalibration:
+    """Each camera's matrices must be finite, its focal lengths positive and its rectifying ``R`` a rotation
+    (zeros or a focal length of 0 give an all-NaN rectify map: every event dropped, disparities of empty grids)."""
+    for side in ("left", "right"):
+        cam, (raw, rect, rot) = getattr(cal, side), names[side]
+        for what, m in ((raw, cam.K), (rect, cam.K_rect), (rot, cam.R), (f"{raw} distortion", cam.distortion)):
+            if not np.isfinite(m).all():
+                raise DataError(f"{cal.path}: {what} holds non-finite values")
+        for what, k in ((raw, cam.K), (rect, cam.K_rect)):
+            if not (k[0, 0] > 0 and k[1, 1] > 0):
+                raise DataError(f"{cal.path}: {what} has focal lengths fx={k[0, 0]:g}, fy={k[1, 1]:g}; they must be "
+                                f"positive")
+        err = float(np.abs(cam.R @ cam.R.T - np.eye(3)).max())
+        if err > 1e-2 or np.linalg.det(cam.R) <= 0:
+            raise DataError(f"{cal.path}: {rot} is not a rotation (R R^T differs from the identity by up to "
+                            f"{err:.3g}, det {np.linalg.det(cam.R):.3g})")
+    return cal
 
 
 def _need_cv2(where) -> None:
