@@ -477,3 +477,31 @@ def test_a_degenerate_or_malformed_calibration_is_one_line(case, message, tmp_pa
     with pytest.raises(DataError, match=re.escape(message)):
         read_stereo_calibration(path)
     assert read_stereo_calibration(_cam_to_cam(tmp_path / "good.yaml")).left.size == (SW, SH)
+
+
+def test_disk_full_during_train_is_one_line_and_leaves_no_partial_checkpoint(tmp_path, small_fs, capfd, monkeypatch):
+    """Orbax's writer threads meet ENOSPC and raise ValueError('RESOURCE_EXHAUSTED ... No space left on device'):
+    no thread tracebacks, one line, the unfinished checkpoint removed (the fast stand-in network)."""
+    from flax import nnx
+
+    import ematch_jax.train.trainer as trainer
+    from _train_standin import StandIn, forward
+    from ematch_jax.data.synth import write_dataset
+    from ematch_jax.io import files
+
+    monkeypatch.setattr(files, "_MIN_FREE_BYTES", 0)
+    data = tmp_path / "data"
+    write_dataset(data, sequences=2, val_sequences=1, seed=2, height=32, width=64, duration_s=0.4, test_sequences=0)
+    real = trainer.train
+    init = lambda cfg, seed: nnx.split(StandIn(rngs=nnx.Rngs(seed), tasks=("flow",)))  # noqa: E731
+    monkeypatch.setattr(trainer, "train", lambda cfg, **kw: real(cfg, apply_fn=forward, init_fn=init, **kw))
+    work = small_fs(64) / "w"  # the config and logs fit, a checkpoint does not
+    argv = ["train", "--data", str(data), "--task", "flow", "--recipe", "tiny", "--workdir", str(work), "--set",
+            "crop=32x32", "--set", "batch_size=2", "--set", "steps=2", "--set", "ckpt_every=1", "--set", "val_every=0",
+            "--set", "compile_cache=", "--set", "tensorboard=false", "--no-progress"]
+    capfd.readouterr()
+    assert main(argv) == 1
+    err = [line for line in capfd.readouterr().err.splitlines() if line.strip()]
+    assert len(err) == 1 and err[0].startswith("ematch-jax train: error: ") and "no space left on device" in err[0], err
+    assert str(work) in err[0]
+    assert not list(work.rglob("*orbax-checkpoint-tmp*"))

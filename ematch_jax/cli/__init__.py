@@ -68,12 +68,14 @@ def main(argv: list[str] | None = None) -> int:
                 check_output(path, output_kind(name, attr, args), "workdir" if attr == "workdir" else "output")
                 if name == "export" and attr == "out":  # its contract beside it
                     check_output(f"{path}.json", "file", "contract")
-        return int(module.run(args) or 0)
+        with quiet_write_errors():  # a full disk in a library's threads: their tracebacks not printed, one line below
+            return int(module.run(args) or 0)
     except UserFacingError as e:  # clear message, no traceback
         print(f"ematch-jax {name}: error: {e}", file=sys.stderr)
         return 1
     except Exception as e:  # a full disk, a read-only folder: one line naming the path
-        line = os_error_line(e)
+        line = os_error_line(e, default=next((str(getattr(args, a)) for a in OUTPUT_ARGUMENTS if getattr(args, a, None)),
+                                             None))
         if line is None:
             raise
         print(f"ematch-jax {name}: error: {line}", file=sys.stderr)
@@ -98,5 +100,5 @@ def output_kind(name: str, attr: str, args) -> str:
 
 
 from ematch_jax.errors import UserFacingError  # noqa: E402
-from ematch_jax.io.files import check_output, os_error_line  # noqa: E402
+from ematch_jax.io.files import check_output, os_error_line, quiet_write_errors  # noqa: E402
 from ematch_jax.kernels.host_memory import keep_freed_memory  # noqa: E402

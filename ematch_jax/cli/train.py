@@ -84,7 +84,19 @@ def run(args) -> int:
 
     from ematch_jax.train.trainer import train
 
-    summary = train(cfg)
+    from ematch_jax.io.model_dir import settled_async_loops
+
+    try:
+        # Orbax's save loops settle before they close: a save failing part-way (a full disk) ends in its error
+        # alone, not followed by 'Event loop is closed' tracebacks of the writes still in flight
+        with settled_async_loops():
+            summary = train(cfg)
+    except Exception as e:
+        from ematch_jax.io.files import os_error_line
+
+        if os_error_line(e) is not None:  # a full disk: the checkpoint Orbax was writing goes (its space with it)
+            _remove_partial_checkpoints(cfg.workdir)
+        raise
     final = summary.get("final") or {}
     parts = [f"{k}={v:.4g}" for k, v in final.items() if k.endswith(("/loss", "/epe")) and isinstance(v, float)]
     print(f"trained {summary['mode']} to step {summary['steps']} in {summary['workdir']}"
@@ -94,3 +106,16 @@ def run(args) -> int:
     for name, path in summary.get("exports", {}).items():
         print(f"export {name}: {path}")
     return 0
+
+
+def _remove_partial_checkpoints(workdir) -> None:
+    """Remove the temporary folders of checkpoints Orbax did not finish (``*.orbax-checkpoint-tmp*``)."""
+    import shutil
+    from pathlib import Path
+
+    for sub in ("checkpoints", "checkpoints_best"):
+        folder = Path(workdir) / sub
+        if folder.is_dir():
+            for p in folder.iterdir():
+                if ".orbax-checkpoint-tmp" in p.name:
+                    shutil.rmtree(p, ignore_errors=True)

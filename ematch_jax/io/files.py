@@ -115,22 +115,30 @@ def _errno_in_text(text: str) -> int | None:
     return None
 
 
-def os_error_line(e: BaseException) -> str | None:
+def os_error_line(e: BaseException, default: str | None = None) -> str | None:
     """``"<path>: <reason>"`` (one line) for a full disk, read-only file system or denied permission anywhere in
     ``e``'s chain of causes (libraries often wrap the ``OSError``, or only say it in their message, as Orbax's
-    ``ValueError: RESOURCE_EXHAUSTED ... No space left on device`` does), else None."""
+    ``ValueError: RESOURCE_EXHAUSTED ... No space left on device`` does), else None. The path is the first one
+    the chain names, else ``default`` (the command's output), else ``output``."""
     seen = set()
+    found = None   # (errno, path or None) of the first write error in the chain
     while e is not None and id(e) not in seen:
         seen.add(id(e))
+        code = where = None
         if isinstance(e, OSError) and e.errno in WRITE_ERRNOS:
-            where = e.filename or _path_in_text(str(e)) or "output"
-            return f"{where}: {os.strerror(e.errno).lower()}"
-        if isinstance(e, (OSError, ValueError, RuntimeError)):
+            code, where = e.errno, e.filename or _path_in_text(str(e))
+        elif isinstance(e, (OSError, ValueError, RuntimeError)):
             code = _errno_in_text(str(e))
-            if code is not None:
-                return f"{_path_in_text(str(e)) or 'output'}: {os.strerror(code).lower()}"
+            where = _path_in_text(str(e)) if code is not None else None
+        if code is not None:
+            if found is None or found[1] is None:
+                found = (found or (code, None))[0], where
+            if where:
+                break
         e = e.__cause__ or e.__context__
-    return None
+    if found is None:
+        return None
+    return f"{found[1] or default or 'output'}: {os.strerror(found[0]).lower()}"
 
 
 def _path_in_text(text: str) -> str | None:
@@ -233,3 +241,53 @@ def shape_mismatch(expected: dict, got: dict, *, limit: int = 6) -> str | None:
     if reshaped:
         parts.append("mis-shaped: " + ", ".join(f"{k} {tuple(got[k])} vs {tuple(expected[k])}" for k in reshaped[:limit]))
     return "; ".join(parts) or None
+
+
+class _DropWriteErrors:
+    """A ``logging`` filter dropping records of a full disk / read-only / denied write (their exception or message):
+    a library's threads (Orbax's writers) log one traceback each, the command then says it in one line."""
+
+    def filter(self, record) -> bool:
+        exc = record.exc_info[1] if record.exc_info else None
+        if exc is not None and os_error_line(exc) is not None:
+            return False
+        try:
+            return _errno_in_text(record.getMessage()) is None
+        except Exception:  # noqa: BLE001 - a record whose message cannot be formatted is not ours to drop
+            return True
+
+
+class quiet_write_errors:
+    """``with quiet_write_errors(): ...``: while a command runs, a full disk (or a read-only / denied folder) met in a
+    library's own threads is not printed as their tracebacks (loggers ``absl`` and the root's handlers, and
+    ``threading.excepthook``); the command's own error then reports it in one line."""
+
+    _LOGGERS = ("absl", "orbax", "jax", "")
+
+    def __enter__(self):
+        import logging
+        import threading
+
+        self._filter = _DropWriteErrors()
+        self._targets = []
+        for name in self._LOGGERS:
+            logger = logging.getLogger(name)
+            for target in [logger, *logger.handlers]:
+                target.addFilter(self._filter)
+                self._targets.append(target)
+        self._hook = threading.excepthook
+
+        def hook(args, previous=self._hook):
+            if args.exc_value is not None and os_error_line(args.exc_value) is not None:
+                return
+            previous(args)
+
+        threading.excepthook = hook
+        return self
+
+    def __exit__(self, *exc) -> None:
+        import threading
+
+        for target in self._targets:
+            target.removeFilter(self._filter)
+        threading.excepthook = self._hook
