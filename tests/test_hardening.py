@@ -383,6 +383,24 @@ def test_synth_options_are_checked_as_settings(options, message, tmp_path, capsy
     assert not (tmp_path / "d").exists()
 
 
+@pytest.mark.parametrize("argv,message", [
+    (["eval", "--checkpoint", "x", "--data", ".", "--task", "disparity", "--out", "o.json", "--constant", "nan"],
+     "--constant=nan: expected a number in [0, 10000]"),
+    (["export", "--checkpoint", "x", "--task", "flow", "--height", "100000", "--width", "8", "--out", "a.jx"],
+     "--height=100000: expected an integer <= 8192"),
+    (["check-submission", ".", "--data", ".", "--task", "flow", "--height", "-3"],
+     "--height=-3: expected an integer in [1, 8192]"),
+    (["demo", "--duration-s", "inf"], "--duration-s=inf: expected a number in [0.3, 4000]"),
+    (["cache-voxels", "--data", ".", "--out", "c", "--task", "flow", "--bins", "0"],
+     "--bins=0: expected an integer in [1, 256]"),
+])
+def test_every_commands_numeric_options_are_checked_as_settings(argv, message, tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert main(argv) == 1
+    one_error_line(capsys, message)
+    assert not list(tmp_path.iterdir())  # nothing written
+
+
 @pytest.fixture(scope="module")
 def frames_100x130(tmp_path_factory):
     """synth's data of 100x130 (it writes it without complaint): not a multiple of the model's stride."""

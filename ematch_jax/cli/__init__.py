@@ -62,6 +62,9 @@ def main(argv: list[str] | None = None) -> int:
     module.add_arguments(parser)
     args = parser.parse_args(argv[1:])
     try:
+        from ematch_jax.train.recipes import COMMAND_OPTION_RULES, check_options
+
+        check_options(args, COMMAND_OPTION_RULES.get(name, {}))  # numeric options: finite, in range, as --set's
         for attr in OUTPUT_ARGUMENTS:  # before any computing: a run must not end on an unwritable output
             if getattr(args, attr, None):
                 path = getattr(args, attr)

@@ -45,7 +45,7 @@ def run(args: argparse.Namespace) -> int:
     from ematch_jax.data.synth import write_dataset
     from ematch_jax.train.recipes import SYNTH_OPTION_RULES, check_options
 
-    check_options(args, SYNTH_OPTION_RULES)  # finite and in range, before anything is written
+    check_options(args, SYNTH_OPTION_RULES)  # also when run() is called without the CLI (main checks first)
     start = time.perf_counter()
     info = write_dataset(
         args.out_dir, sequences=args.sequences, seed=args.seed, height=args.height, width=args.width,

@@ -573,6 +573,28 @@ SYNTH_OPTION_RULES: dict[str, _Rule] = {
 }
 
 
+#: the largest input side of a network run (DSEC's frames are 640x480; beyond this a run is an input mistake)
+MAX_INPUT_SIDE = 8192
+
+#: every command's numeric options (argparse ``dest`` -> rule): finite and in range, checked by the CLI before
+#: anything runs (lower bounds a command checks itself, with its own message, are left to it)
+COMMAND_OPTION_RULES: dict[str, dict[str, _Rule]] = {
+    "synth": SYNTH_OPTION_RULES,
+    "demo": {"steps": _int(1), "sequences": _int(1, 10_000), "height": _int(32, SYNTH_MAX_SIDE),
+             "width": _int(32, SYNTH_MAX_SIDE), "seed": _int(0, SEED_MAX),
+             "duration_s": SYNTH_OPTION_RULES["duration_s"]},
+    "export": {"height": _int(None, MAX_INPUT_SIDE), "width": _int(None, MAX_INPUT_SIDE), "batch": _int(None, 1024)},
+    "predict": {"height": _int(None, MAX_INPUT_SIDE), "width": _int(None, MAX_INPUT_SIDE),
+                "batch_size": _int(None, 4096)},
+    "eval": {"constant": _Number(0, 10_000, optional=True, note="px of disparity"), "batch_size": _int(None, 4096),
+             "bins": _int(1, 256, optional=True), "pictures_per_sequence": _int(0, 100_000)},
+    "check-submission": {"height": _int(1, MAX_INPUT_SIDE, optional=True),
+                         "width": _int(1, MAX_INPUT_SIDE, optional=True), "max_listed": _int(0)},
+    "cache-voxels": {"bins": _int(1, 256), "dt_ms": _int(1, 100_000)},
+    "show-voxels": {"index": _int(0), "bins": _int(1, 256)},
+}
+
+
 def check_options(args, rules: dict[str, _Rule]) -> None:
     """Check a command's numeric options with the rules ``--set`` uses (finite, in range): a one-line
     :class:`SettingsError` naming the option (``--duration-s=nan: expected a number in [0.3, 4000] ...``)."""
