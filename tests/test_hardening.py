@@ -128,9 +128,10 @@ def test_recording_rerun_replaces_the_whole_output_and_a_failed_run_leaves_it(ti
     foreign = tmp_path / "mine"
     foreign.mkdir()
     (foreign / "notes.txt").write_text("mine")
+    (foreign / ".git").mkdir()
     assert main(predict_recording_argv(tiny_model_dir, rec, foreign)) == 1
-    one_error_line(capsys, "notes.txt", "choose a new or empty folder")
-    assert sorted(p.name for p in foreign.iterdir()) == ["notes.txt"]
+    one_error_line(capsys, ".git, notes.txt", "choose a new or empty folder")
+    assert sorted(p.name for p in foreign.iterdir()) == [".git", "notes.txt"]
 
 
 # ------------------------------------------------------------------------------ (i) a full disk

@@ -194,7 +194,8 @@ class StagedFolder:
         self.path = Path(path)
         check_output(self.path, "folder", what)
         if self.path.is_dir() and owned:
-            foreign = sorted(p.name for p in self.path.iterdir() if p.name not in owned and not p.name.startswith("."))
+            foreign = sorted(p.name for p in self.path.iterdir()
+                             if p.name not in owned and not (p.name.startswith(".") and ".tmp-" in p.name))
             if foreign:
                 raise UserFacingError(f"{self.path}: the {what} holds files this command does not write "
                                       f"({', '.join(foreign[:5])}{', ...' if len(foreign) > 5 else ''}); choose a new "
