@@ -77,8 +77,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"ematch-jax {name}: error: {e}", file=sys.stderr)
         return 1
     except Exception as e:  # a full disk, a read-only folder: one line naming the path
-        line = os_error_line(e, default=next((str(getattr(args, a)) for a in OUTPUT_ARGUMENTS if getattr(args, a, None)),
-                                             None))
+        outputs = [str(getattr(args, a)) for a in OUTPUT_ARGUMENTS if getattr(args, a, None)]
+        line = os_error_line(e, default=outputs[0] if outputs else None)
         if line is None:
             raise
         print(f"ematch-jax {name}: error: {line}", file=sys.stderr)

@@ -73,8 +73,8 @@ def check_or_write_config(workdir: Path, cfg: TrainConfig, model_cfg) -> bool:
         if not (isinstance(saved, dict) and isinstance(saved.get("train", {}), dict)
                 and isinstance(saved.get("model", {}), dict)):
             kind = type(saved.get("train") if isinstance(saved, dict) else saved).__name__
-            raise CheckpointError(f"{path}: not a training run's config (a JSON {kind} where an object with 'train' and "
-                                  f"'model' belongs); remove it or use a new --workdir")
+            raise CheckpointError(f"{path}: not a training run's config (a JSON {kind} where an object with "
+                                  f"'train' and 'model' belongs); remove it or use a new --workdir")
         diffs = incompatible_changes(saved.get("train", {}), doc["train"])
         if saved.get("model") != doc["model"]:
             diffs.append("model config: " + ", ".join(
