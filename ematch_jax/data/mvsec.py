@@ -34,6 +34,7 @@ release's sparse mask), ``sequence``, ``index`` (the image / depth frame number)
 """
 from __future__ import annotations
 
+import json
 import re
 import threading
 import zipfile
@@ -44,6 +45,9 @@ import numpy as np
 from ematch_jax.errors import DataError
 
 HEIGHT, WIDTH = 260, 346
+#: a file beside ``data_hdf5/`` (written by the synthetic generator) giving sample ranges ``[A, B)`` per recording
+#: and split, ``{"<seq>": {"dt1": [A, B], ...}}``; where it names a recording and split, it replaces the release's
+RANGES_FILE = "ematch_mvsec_ranges.json"
 FLOW_CROP = (256, 256)
 DISPARITY_CROP = (256, 320)
 #: rows from this one down are invalid on outdoor sequences (the car's hood), as in the release
@@ -89,6 +93,18 @@ def is_mvsec_folder(root) -> bool:
 def list_sequences(root) -> list[str]:
     """Sorted names of the recordings in the folder (from ``<seq>_data.hdf5``)."""
     return sorted(p.name[: -len("_data.hdf5")] for p in data_folder(root).glob("*_data.hdf5"))
+
+
+def read_folder_ranges(root) -> dict:
+    """The folder's :data:`RANGES_FILE` (beside or inside ``data_hdf5/``), else ``{}``."""
+    root = Path(root)
+    for p in (root / RANGES_FILE, data_folder(root) / RANGES_FILE):
+        if p.is_file():
+            try:
+                return json.loads(p.read_text())
+            except ValueError as e:
+                raise DataError(f"{p}: not valid JSON ({e})") from None
+    return {}
 
 
 def environment(seq: str) -> str:
@@ -419,6 +435,7 @@ class _MVSECBase:
         if frames is not None and isinstance(frames, str):
             frames = parse_frames(frames)
         self.recordings = {s: MVSECRecording(self.root, s) for s in self.sequences}
+        self.folder_ranges = read_folder_ranges(self.root)
         self._index: list[tuple[str, int]] = []
         self.ranges: dict[str, tuple[int, int]] = {}
         for s in self.sequences:
@@ -435,7 +452,7 @@ class _MVSECBase:
     def _range(self, seq: str, frames) -> tuple[int, int]:
         rec = self.recordings[seq]
         if frames is None:
-            r = self._protocol_range(seq)
+            r = self.folder_ranges.get(seq, {}).get(self.split) or self._protocol_range(seq)
             if r is None:
                 raise DataError(f"{rec.data_path}: the {self.split} protocol has no {self.part} sample range for "
                                 f"{seq}; give one with --frames A:B")
