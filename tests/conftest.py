@@ -26,6 +26,17 @@ def official_fixture(name: str) -> Path:
     return path
 
 
+def mvsec_fixture(name: str) -> Path:
+    """Path of ``mvsec/<name>`` (the MVSEC-format fixture); skips (or fails under ``CI=true``) when it is absent."""
+    path = fixtures_root() / "mvsec" / name
+    if not path.exists():
+        msg = f"MVSEC fixture {path} not found (set EMATCH_FIXTURES to the fixtures folder)"
+        if os.environ.get("CI", "").lower() == "true":
+            pytest.fail(msg)
+        pytest.skip(msg)
+    return path
+
+
 @pytest.fixture(scope="session")
 def parity_npz():
     import numpy as np

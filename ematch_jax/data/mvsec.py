@@ -167,21 +167,26 @@ def release_voxel_grid(events: np.ndarray, *, bins: int, height: int = HEIGHT, w
     whose events share one timestamp, or no events, gives zeros (the release divides 0 by 0 there, and every
     event drops out).
     """
-    grid = np.zeros(bins * height * width, np.float64)
+    size = bins * height * width
     events = np.asarray(events, np.float64).reshape(-1, 4)
     if len(events) and events[-1, 2] != events[0, 2]:
         xs, ys, ts, ps = events[:, 0], events[:, 1], events[:, 2], events[:, 3]
         ts = (bins - 1) * (ts - ts[0]) / (ts[-1] - ts[0])
         x0, y0, t0 = xs.astype(np.int64), ys.astype(np.int64), ts.astype(np.int64)
+        idx, wts = [], []
         for xi in (x0, x0 + 1):
             wx = ps * (1 - np.abs(xi - xs))
             for yi in (y0, y0 + 1):
                 wxy = wx * (1 - np.abs(yi - ys))
                 for ti in (t0, t0 + 1):
-                    m = (xi < width) & (xi >= 0) & (yi < height) & (yi >= 0) & (ti >= 0) & (ti < bins)
                     w = wxy * (1 - np.abs(ti - ts))
-                    idx = xi + yi * width + ti * (width * height)
-                    grid += np.bincount(idx[m], weights=w[m], minlength=grid.size)
+                    # zero weights (the far neighbour of an integer coordinate) add nothing: left out
+                    m = (xi < width) & (xi >= 0) & (yi < height) & (yi >= 0) & (ti >= 0) & (ti < bins) & (w != 0)
+                    idx.append((xi + yi * width + ti * (width * height))[m])
+                    wts.append(w[m])
+        grid = np.bincount(np.concatenate(idx), weights=np.concatenate(wts), minlength=size)
+    else:
+        grid = np.zeros(size, np.float64)
     grid = grid.astype(np.float32)
     nz = np.nonzero(grid)[0]
     if len(nz):
@@ -293,6 +298,8 @@ class MVSECRecording:
             raise DataError(f"{self.data_path}: sequence {seq!r} not in the folder (recordings there: {have})")
         if not self.gt_path.is_file():
             raise DataError(f"{self.gt_path}: ground-truth file not found (needed beside {self.data_path.name})")
+        if not self.calib_path.is_file():
+            raise DataError(f"{self.calib_path}: calibration zip not found (needed for {seq})")
         self._files: dict[str, object] = {}
         self._small: dict[tuple, np.ndarray] = {}
         self._lock = threading.RLock()
@@ -417,6 +424,7 @@ def split_sequences(split: str, part: str = "test") -> tuple[str, ...]:
 
 class _MVSECBase:
     task = ""
+    cameras: tuple[str, ...] = ("left",)
     crop_size: tuple[int, int] = (HEIGHT, WIDTH)
 
     def __init__(self, root, split: str, part: str = "test", sequences=None, frames=None, bins: int = 15,
@@ -436,6 +444,9 @@ class _MVSECBase:
             frames = parse_frames(frames)
         self.recordings = {s: MVSECRecording(self.root, s) for s in self.sequences}
         self.folder_ranges = read_folder_ranges(self.root)
+        for rec in self.recordings.values():
+            for cam in self.cameras:
+                rec.events(cam)  # (N, 4) or a DataError now, not at the first sample
         self._index: list[tuple[str, int]] = []
         self.ranges: dict[str, tuple[int, int]] = {}
         for s in self.sequences:
@@ -556,6 +567,7 @@ class MVSECDisparity(_MVSECBase):
 
     task = "disparity"
     crop_size = DISPARITY_CROP
+    cameras = ("left", "right")
 
     def _protocol_range(self, seq):
         r = (DISPARITY_TEST_FRAMES if self.part == "test" else DISPARITY_TRAIN_FRAMES).get(seq)
