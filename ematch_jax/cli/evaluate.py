@@ -8,10 +8,19 @@ needs no ground truth, > 1 = the flow sharpens the events, zero flow = 1; :mod:`
 ``overall.flow_warp_score`` and ``sequences.<name>.flow_warp_score`` (``mean``, ``median``, ``frames``,
 ``frames_scored``, ``fraction_above_1``), ``frames[k].flow_warp_score``, and its definition under the top-level
 ``flow_warp_score``; ``--no-warp-score`` skips it.
+
+MVSEC (a ``--data`` folder holding ``<seq>_data.hdf5``, itself or in ``data_hdf5/``): ``--split dt1|dt4`` (flow)
+or ``split1|split3`` (disparity) runs the release's protocol (its sequences, sample ranges, centre crop, masks and
+per-frame metrics; :mod:`ematch_jax.data.mvsec`, :mod:`ematch_jax.eval.mvsec_metrics`); ``--task`` follows from the
+split. ``--sequence NAME`` runs the protocol on one recording of the folder (also one outside the split's list),
+``--frames A:B`` on samples ``[A, B)`` (image numbers for flow, depth frame numbers for disparity), required where
+the protocol has no range for the recording.
 """
 from __future__ import annotations
 
 import argparse
+
+from pathlib import Path
 
 from ematch_jax.cli.options import add_ops_argument, ops_from_args, task_help
 from ematch_jax.io.files import write_json_atomic
@@ -20,14 +29,21 @@ from ematch_jax.io.files import write_json_atomic
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--checkpoint", metavar="DIR",
                    help="model directory (import-official output or a training export)")
-    p.add_argument("--baseline", choices=("zero-flow", "constant-disparity"),
-                   help="evaluate a baseline instead of a checkpoint")
+    p.add_argument("--baseline", type=_baseline, metavar="NAME",
+                   help="evaluate a baseline instead of a checkpoint: zero-flow, constant-disparity or "
+                        "constant-disparity=PX")
     p.add_argument("--constant", type=float, metavar="PX",
                    help="value of --baseline constant-disparity (default: median of the train split's ground truth)")
-    p.add_argument("--data", required=True, metavar="DIR", help="DSEC-format root (real or synthetic)")
-    p.add_argument("--split", default="val", help="train, val or test (test only where ground truth exists; default val)")
-    p.add_argument("--task", required=True, choices=("flow", "disparity"),
-                   help=task_help(("flow", "disparity"), "what to evaluate"))
+    p.add_argument("--data", required=True, metavar="DIR",
+                   help="DSEC-format root or MVSEC folder (real or synthetic; the format is detected)")
+    p.add_argument("--split", default=None,
+                   help="DSEC: train, val or test (test only where ground truth exists; default val); "
+                        "MVSEC: dt1, dt4 (flow), split1, split3 (disparity)")
+    p.add_argument("--task", choices=("flow", "disparity"),
+                   help=task_help(("flow", "disparity"), "what to evaluate (required for DSEC; MVSEC: from --split)"))
+    p.add_argument("--sequence", metavar="NAME", help="MVSEC: run the split's protocol on this recording only")
+    p.add_argument("--frames", metavar="A:B",
+                   help="MVSEC: samples [A, B) (image numbers for flow, depth frame numbers for disparity)")
     p.add_argument("--out", required=True, metavar="JSON", help="where to write the metrics (JSON)")
     p.add_argument("--sequences", nargs="+", metavar="SEQ", help="only these sequences")
     p.add_argument("--max-samples", type=int, metavar="N", help="only the first N samples (smoke runs)")
@@ -47,7 +63,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     import datetime
-    from pathlib import Path
 
     from ematch_jax import __version__
     from ematch_jax.errors import UserFacingError
@@ -63,6 +78,21 @@ def run(args: argparse.Namespace) -> int:
 
     if (args.checkpoint is None) == (args.baseline is None):
         raise UserFacingError("give exactly one of --checkpoint DIR or --baseline NAME")
+    if args.baseline and "=" in args.baseline:
+        name, value = args.baseline.split("=", 1)
+        if args.constant is not None and args.constant != float(value):
+            raise UserFacingError(f"--baseline {args.baseline} and --constant {args.constant} disagree")
+        args.baseline, args.constant = name, float(value)
+    from ematch_jax.data.mvsec import is_mvsec_folder
+
+    if Path(args.data).is_dir() and is_mvsec_folder(args.data):
+        return _run_mvsec(args)
+    if args.task is None:
+        raise UserFacingError("--task flow|disparity is required for DSEC-format data")
+    if args.sequence or args.frames:
+        raise UserFacingError("--sequence and --frames are MVSEC options; for DSEC use --sequences")
+    if args.split is None:
+        args.split = "val"
     if args.baseline == "zero-flow" and args.task != "flow":
         raise UserFacingError("--baseline zero-flow needs --task flow")
     if args.baseline == "constant-disparity" and args.task != "disparity":
@@ -155,6 +185,128 @@ def run(args: argparse.Namespace) -> int:
         },
         **{k: result[k] for k in ("task", "columns", "convention", "overall", "sequences")},
         **({"flow_warp_score": result["flow_warp_score"]} if "flow_warp_score" in result else {}),
+        "frames": result["frames_detail"],
+    }
+    out = write_json_atomic(args.out, report)
+    print(f"wrote {out}")
+    return 0
+
+
+def _baseline(text: str) -> str:
+    """``zero-flow``, ``constant-disparity`` or ``constant-disparity=PX`` (argparse type)."""
+    if text in ("zero-flow", "constant-disparity"):
+        return text
+    if text.startswith("constant-disparity="):
+        try:
+            value = float(text.split("=", 1)[1])
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r}: constant-disparity=PX needs a number") from None
+        return f"constant-disparity={value}"
+    raise argparse.ArgumentTypeError(f"{text!r}: expected zero-flow, constant-disparity or constant-disparity=PX")
+
+
+def _run_mvsec(args: argparse.Namespace) -> int:
+    """``eval`` on an MVSEC folder (see the module docstring)."""
+    import datetime
+    from pathlib import Path
+
+    from ematch_jax import __version__
+    from ematch_jax.data import mvsec
+    from ematch_jax.errors import UserFacingError
+    from ematch_jax.eval.evaluation import (
+        best_constant_disparity,
+        checkpoint_predictor,
+        constant_disparity_predictor,
+        zero_flow_predictor,
+    )
+    from ematch_jax.eval.mvsec_eval import evaluate_mvsec
+    from ematch_jax.eval.mvsec_metrics import format_table
+
+    data = Path(args.data)
+    if args.split not in mvsec.SPLITS:
+        raise UserFacingError(f"{data} is an MVSEC folder: --split must be one of {', '.join(mvsec.SPLITS)}"
+                              + (f", got {args.split!r}" if args.split else ""))
+    task = mvsec.SPLITS[args.split][0]
+    if args.task is not None and args.task != task:
+        raise UserFacingError(f"--split {args.split} is a {task} protocol, but --task {args.task} was given")
+    if args.baseline == "zero-flow" and task != "flow":
+        raise UserFacingError(f"--baseline zero-flow needs a flow split (dt1, dt4), not {args.split}")
+    if args.baseline == "constant-disparity" and task != "disparity":
+        raise UserFacingError(f"--baseline constant-disparity needs a disparity split (split1, split3), not {args.split}")
+    if args.batch_size < 1:
+        raise UserFacingError(f"--batch-size must be >= 1, got {args.batch_size}")
+    if args.max_samples is not None and args.max_samples < 1:
+        raise UserFacingError(f"--max-samples must be >= 1, got {args.max_samples}")
+    sequences = [args.sequence] if args.sequence else (list(args.sequences) if args.sequences else None)
+    frames = mvsec.parse_frames(args.frames)
+
+    bins = args.bins
+    what: dict = {}
+    if args.checkpoint is not None:
+        from ematch_jax.io.model_dir import read_config, resolve_model_dir
+
+        cfg, _ = read_config(args.checkpoint)
+        if task not in cfg.tasks:
+            raise UserFacingError(f"{args.checkpoint}: the model has no {task} head (tasks: {', '.join(cfg.tasks)})")
+        if bins is not None and bins != cfg.bins:
+            raise UserFacingError(f"--bins {bins} but {args.checkpoint} was trained with {cfg.bins} bins")
+        bins = cfg.bins
+    bins = bins or 15
+    dataset = mvsec.open_split(data, args.split, "test", sequences=sequences, frames=frames, bins=bins)
+    if len(dataset) == 0:
+        raise UserFacingError(f"{data}: no samples in MVSEC split {args.split!r}")
+
+    if args.checkpoint is not None:
+        predict_fn, predictor = checkpoint_predictor(args.checkpoint, task, x64=args.x64, ops=ops_from_args(args))
+        what = {"checkpoint": str(resolve_model_dir(args.checkpoint).resolve()), "tasks": list(cfg.tasks),
+                "compat": getattr(cfg, "compat", None), "bins": cfg.bins, "ops": predictor.model.ops.describe()}
+    elif args.baseline == "zero-flow":
+        predict_fn, what = zero_flow_predictor(), {"baseline": "zero-flow"}
+    else:
+        value, source = args.constant, "--constant"
+        if value is None:
+            train = mvsec.open_split(data, args.split, "train", bins=bins)
+            value = best_constant_disparity(train, progress=not args.no_progress)
+            source = f"median of the valid ground truth of the split's training recordings {train.sequences}"
+        predict_fn = constant_disparity_predictor(value)
+        what = {"baseline": "constant-disparity", "constant_px": value, "constant_from": source}
+
+    callback = None
+    if args.pictures:
+        from ematch_jax.eval.viz import sample_panel
+
+        drawn: dict[str, int] = {}
+
+        def callback(i, item, pred):
+            seq = str(item["sequence"])
+            if drawn.get(seq, 0) >= args.pictures_per_sequence:
+                return
+            drawn[seq] = drawn.get(seq, 0) + 1
+            no = int(item["index"])
+            sample_panel(Path(args.pictures) / seq / f"{no:06d}.png", task, item["v0"], item["v1"], pred=pred,
+                         gt=item.get(task), valid=item.get("valid"), title=f"{seq} {no}")
+
+    result = evaluate_mvsec(predict_fn, dataset, batch_size=args.batch_size, max_samples=args.max_samples,
+                            progress=not args.no_progress, callback=callback)
+    print(format_table(result))
+    dt = mvsec.SPLITS[args.split][1]
+    protocol = {
+        "dataset": "MVSEC", "split": args.split, "task": task, "part": "test",
+        "sample_ranges": {s: list(r) for s, r in dataset.ranges.items()},
+        "sample_numbers": "image numbers" if task == "flow" else "depth frame numbers",
+        "crop": list(dataset.crop_size),
+        **({"dt_images": dt} if task == "flow" else {"window_s": mvsec.DISPARITY_WINDOW_S,
+                                                     "fB": {s: r.fb for s, r in dataset.recordings.items()}}),
+    }
+    report = {
+        "evaluated": {**what, "data": str(data.resolve()), "format": "mvsec", "split": args.split, "task": task,
+                      "protocol": protocol, "sequences": sorted(result["sequences"]), "samples": result["samples"],
+                      "samples_in_split": len(dataset), "max_samples": args.max_samples, "bins": bins,
+                      "x64": bool(args.x64), "ematch_jax_version": __version__,
+                      "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+                      "seconds": round(result["seconds"], 3)},
+        **{k: result[k] for k in ("task", "convention", "overall", "sequences") if k in result},
+        **({"notes": result["notes"]} if "notes" in result else {}),
         "frames": result["frames_detail"],
     }
     out = write_json_atomic(args.out, report)

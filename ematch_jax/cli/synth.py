@@ -1,4 +1,6 @@
-"""``ematch-jax synth OUT_DIR``: write synthetic DSEC-format stereo event sequences."""
+"""``ematch-jax synth OUT_DIR``: write synthetic DSEC-format stereo event sequences, or with ``--format mvsec`` an
+MVSEC-format folder (``OUT_DIR/data_hdf5/``: 346x260 stereo events, flow_dist and depth ground truth, the
+calibration zips; :mod:`ematch_jax.data.mvsec_synth`)."""
 from __future__ import annotations
 
 import argparse
@@ -7,7 +9,13 @@ from ematch_jax.cli.options import add_no_progress_argument
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("out_dir", metavar="OUT_DIR", help="folder to write (DSEC layout)")
+    parser.add_argument("out_dir", metavar="OUT_DIR", help="folder to write (DSEC layout, or MVSEC's with --format mvsec)")
+    parser.add_argument("--format", choices=("dsec", "mvsec"), default="dsec",
+                        help="dsec (default): the DSEC layout; mvsec: MVSEC's HDF5 layout at 346x260 (recordings "
+                             "named by --recordings; --height, --width and the sequence counts do not apply)")
+    parser.add_argument("--recordings", nargs="+", metavar="NAME", default=None,
+                        help="--format mvsec: recordings to write, named like MVSEC's (default indoor_flying1-3, "
+                             "outdoor_day1-2)")
     parser.add_argument("--sequences", type=int, default=2, help="training sequences (default 2)")
     parser.add_argument("--test-sequences", type=int, default=1, help="test sequences (default 1)")
     parser.add_argument("--val-sequences", type=int, default=None,
@@ -45,6 +53,21 @@ def run(args: argparse.Namespace) -> int:
     from ematch_jax.data.synth import write_dataset
 
     start = time.perf_counter()
+    if args.format == "mvsec":
+        from ematch_jax.data.mvsec_synth import DEFAULT_SEQUENCES, write_synthetic_mvsec
+
+        info = write_synthetic_mvsec(args.out_dir, sequences=args.recordings or DEFAULT_SEQUENCES, seed=args.seed,
+                                     duration_s=args.duration_s, distortion=args.distortion,
+                                     render_hz=args.render_hz, progress=not args.no_progress)
+        for s in info["sequences"]:
+            print(f"{s['name']}: {s['events']['left']} + {s['events']['right']} events, {s['images']} images, "
+                  f"{s['gt_maps']} ground-truth maps; sample ranges {s['ranges']}")
+        print(f"wrote {args.out_dir} (MVSEC format) in {time.perf_counter() - start:.1f} s")
+        return 0
+    if args.recordings:
+        from ematch_jax.errors import UserFacingError
+
+        raise UserFacingError("--recordings needs --format mvsec")
     info = write_dataset(
         args.out_dir, sequences=args.sequences, seed=args.seed, height=args.height, width=args.width,
         duration_s=args.duration_s, test_sequences=args.test_sequences, val_sequences=args.val_sequences,

@@ -1,0 +1,71 @@
+"""``ematch-jax synth --format mvsec`` and ``eval`` on an MVSEC folder (checkpoint and both baselines), in process."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from ematch_jax.cli import main
+
+
+@pytest.fixture(scope="module")
+def mvsec_root(tmp_path_factory):
+    out = tmp_path_factory.mktemp("mvsec_cli") / "MVSEC"
+    assert main(["synth", str(out), "--format", "mvsec", "--recordings", "indoor_flying1", "--duration-s", "0.45",
+                 "--seed", "1", "--no-progress"]) == 0
+    return out
+
+
+def _eval(tmp_path, root, *extra):
+    out = tmp_path / "m.json"
+    rc = main(["eval", "--data", str(root), "--out", str(out), "--no-progress", *extra])
+    return rc, (json.loads(out.read_text()) if rc == 0 else None)
+
+
+def test_eval_zero_flow_and_frames(tmp_path, mvsec_root):
+    rc, rep = _eval(tmp_path, mvsec_root, "--split", "dt4", "--baseline", "zero-flow", "--sequence", "indoor_flying1",
+                    "--frames", "5:8")
+    assert rc == 0
+    ev = rep["evaluated"]
+    assert ev["format"] == "mvsec" and ev["task"] == "flow" and ev["samples"] == 3
+    assert ev["protocol"]["sample_ranges"] == {"indoor_flying1": [5, 8]} and ev["protocol"]["crop"] == [256, 256]
+    for part in ("dense", "sparse"):
+        assert set(rep["overall"][part]) == {"EPE", "1PE", "2PE", "3PE", "outlier"}
+        assert rep["overall"][part]["EPE"] > 0
+    assert rep["sequences"]["indoor_flying1"]["dense"]["EPE"] == pytest.approx(rep["overall"]["dense"]["EPE"])
+    assert "sparse.outlier" in rep["notes"] and len(rep["frames"]) == 3
+    assert [f["frame"] for f in rep["frames"]] == [5, 6, 7]
+
+
+def test_eval_constant_disparity(tmp_path, mvsec_root, capsys):
+    rc, rep = _eval(tmp_path, mvsec_root, "--split", "split1", "--baseline", "constant-disparity=12.5",
+                    "--max-samples", "2")
+    assert rc == 0
+    assert rep["evaluated"]["constant_px"] == 12.5 and rep["evaluated"]["samples"] == 2
+    assert set(rep["overall"]) >= {"1PE", "MAE", "mean_depth_error", "median_depth_error"}
+    assert rep["overall"]["MAE"] > 0 and rep["evaluated"]["protocol"]["crop"] == [256, 320]
+    # the default constant: the training recordings of split1 (indoor_flying2, 3) are not in this folder
+    rc, _ = _eval(tmp_path, mvsec_root, "--split", "split1", "--baseline", "constant-disparity")
+    assert rc == 1 and "indoor_flying2_data.hdf5" in capsys.readouterr().err
+
+
+def test_eval_checkpoint(tmp_path, mvsec_root, tiny_model_dir):
+    rc, rep = _eval(tmp_path, mvsec_root, "--split", "dt1", "--checkpoint", str(tiny_model_dir), "--sequence",
+                    "indoor_flying1", "--frames", "2:3")
+    assert rc == 0 and rep["evaluated"]["samples"] == 1 and "checkpoint" in rep["evaluated"]
+    assert np.isfinite(rep["overall"]["dense"]["EPE"])
+
+
+def test_eval_mvsec_errors(tmp_path, mvsec_root, capsys):
+    rc, _ = _eval(tmp_path, mvsec_root, "--split", "val", "--baseline", "zero-flow")
+    assert rc == 1 and "dt1, dt4, split1, split3" in capsys.readouterr().err
+    rc, _ = _eval(tmp_path, mvsec_root, "--split", "dt1", "--baseline", "constant-disparity")
+    assert rc == 1 and "needs a disparity split" in capsys.readouterr().err
+    rc, _ = _eval(tmp_path, mvsec_root, "--split", "dt1", "--baseline", "zero-flow", "--sequence", "outdoor_day1")
+    err = capsys.readouterr().err
+    assert rc == 1 and "outdoor_day1_data.hdf5" in err and len(err.strip().splitlines()) == 1
+    rc, _ = _eval(tmp_path, mvsec_root, "--split", "dt1", "--baseline", "zero-flow", "--sequence", "indoor_flying1",
+                  "--frames", "0:500")
+    err = capsys.readouterr().err
+    assert rc == 1 and "indoor_flying1_data.hdf5" in err and len(err.strip().splitlines()) == 1
