@@ -12,7 +12,8 @@ from ematch_jax.cli import main
 @pytest.fixture(scope="module")
 def mvsec_root(tmp_path_factory):
     out = tmp_path_factory.mktemp("mvsec_cli") / "MVSEC"
-    assert main(["synth", str(out), "--format", "mvsec", "--recordings", "indoor_flying1", "--duration-s", "0.45",
+    assert main(["synth", str(out), "--format", "mvsec", "--recordings", "indoor_flying1", "outdoor_day2",
+                 "--duration-s", "0.45",
                  "--seed", "1", "--no-progress"]) == 0
     return out
 
@@ -69,3 +70,26 @@ def test_eval_mvsec_errors(tmp_path, mvsec_root, capsys):
                   "--frames", "0:500")
     err = capsys.readouterr().err
     assert rc == 1 and "indoor_flying1_data.hdf5" in err and len(err.strip().splitlines()) == 1
+
+
+def test_train_two_steps_on_mvsec(tmp_path, mvsec_root, capsys):
+    work = tmp_path / "w"
+    rc = main(["train", "--data", str(mvsec_root), "--task", "flow", "--split", "dt1", "--recipe", "tiny",
+               "--workdir", str(work), "--steps", "2", "--batch-size", "1", "--no-progress",
+               *[a for kv in ("crop=64x64", "val_every=0", "ckpt_every=2", "log_every=1", "tensorboard=false",
+                              "compile_cache=", "ckpt_async=false", "model.num_blocks=1") for a in ("--set", kv)]])
+    assert rc == 0, capsys.readouterr().err
+    run_cfg = json.loads((work / "config.json").read_text())
+    assert run_cfg["train"]["mvsec_split"] == "dt1" and (work / "export" / "last").is_dir()
+    # the training recordings of dt1 (outdoor_day2) came from the folder's ranges; unified is refused
+    rc = main(["train", "--data", str(mvsec_root), "--task", "unified", "--split", "dt1", "--recipe", "tiny",
+               "--workdir", str(tmp_path / "u"), "--steps", "2", "--no-progress"])
+    assert rc == 1 and "unified" in capsys.readouterr().err
+
+
+def test_mvsec_recipe_follows_the_release(tmp_path, mvsec_root, capsys):
+    for task, crop, batch, steps in (("flow", [256, 256], 8, 300000), ("disparity", [256, 320], 4, 200000)):
+        assert main(["train", "--data", str(mvsec_root), "--task", task, "--recipe", "mvsec", "--split",
+                     "dt4" if task == "flow" else "split3", "--workdir", str(tmp_path / task), "--print-config"]) == 0
+        t = json.loads(capsys.readouterr().out)["train"]
+        assert (t["crop"], t["batch_size"], t["steps"], t["lr"]) == (crop, batch, steps, 1e-4)

@@ -22,10 +22,14 @@ HELP = "train flow, disparity or unified models"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--data", required=True, help="DSEC-format data folder (real DSEC or `ematch-jax synth` output)")
+    parser.add_argument("--data", required=True,
+                        help="DSEC-format data folder or MVSEC folder (real, or `ematch-jax synth [--format mvsec]` output)")
+    parser.add_argument("--split", default=None, choices=["dt1", "dt4", "split1", "split3"],
+                        help="MVSEC data: the protocol trained (dt1, dt4: flow on its training recordings; split1, split3: "
+                             "disparity), validated on its test recordings")
     parser.add_argument("--task", required=True, choices=["flow", "disparity", "unified"],
                         help=task_help(("flow", "disparity", "unified"), "what to train"))
-    parser.add_argument("--recipe", default="tiny", choices=["tiny", "synthetic-cpu", "paper-stage1", "paper-stage2"],
+    parser.add_argument("--recipe", default="tiny", choices=["tiny", "synthetic-cpu", "paper-stage1", "paper-stage2", "mvsec"],
                         help="preset of every training setting (default: tiny)")
     parser.add_argument("--workdir", required=True, help="run folder: checkpoints, logs, exports; rerun to resume")
     parser.add_argument("--init-from", default=None, metavar="MODEL_DIR",
@@ -65,6 +69,8 @@ def run(args) -> int:
         value = getattr(args, name)
         if value is not None:
             kw[name] = value
+    if args.split:
+        kw["mvsec_split"] = args.split
     if args.multihost:
         kw["multihost"] = True
     if args.no_progress:

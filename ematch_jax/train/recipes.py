@@ -349,6 +349,7 @@ class TrainConfig:
     coordinator_timeout: int = 300
     compile_cache: str | None = None
     ops: str = "auto"
+    mvsec_split: str | None = None
 
     def __post_init__(self):
         if not self.crop and isinstance(self.crop, (tuple, list)):
@@ -468,6 +469,7 @@ FIELD_RULES: dict[str, _Rule] = {
     "coordinator_timeout": _int(1, note="seconds to join a multi-process cluster"),
     "compile_cache": _Str(optional=True, note="'' = off, null = the default folder"),
     "ops": _Choice(OPS_CHOICES),
+    "mvsec_split": _Str(optional=True, note="MVSEC data: dt1, dt4 (flow), split1, split3 (disparity)"),
 }
 
 RECIPES: dict[str, dict[str, Any]] = {
@@ -477,17 +479,28 @@ RECIPES: dict[str, dict[str, Any]] = {
                          schedule_extra=None, log_every=100, ckpt_every=1000, val_every=10_000),
     "tiny": dict(model_preset="tiny", steps=300, crop=(96, 128), batch_size=4, lr=4e-4, pct_start=0.05,
                  schedule_extra=0, log_every=10, ckpt_every=50, keep_last=2, val_every=100, val_max_samples=32),
+    # the release's MVSEC runs (scripts/train/{flow,disparity}/mvsec_ematch_*.sh, train_mvsec_ematch_*.py): flow
+    # batch 8, 300k steps, 256x256 crops; disparity (see MVSEC_DISPARITY) batch 4, 200k steps, 256x320
+    "mvsec": dict(model_preset="paper", steps=300_000, crop=(256, 256), batch_size=8, lr=1e-4, pct_start=0.01,
+                  grad_clip=1.0, schedule_extra=None, log_every=100, ckpt_every=1000, val_every=10_000),
     "synthetic-cpu": dict(model_preset="tiny", steps=1800, crop=(128, 320), batch_size=2, lr=8e-4, pct_start=0.05,
                           schedule_extra=0, log_every=20, ckpt_every=100, keep_last=2, val_every=400,
                           val_max_samples=32),
 }
 
 
+#: what the ``mvsec`` recipe changes for ``mode="disparity"`` (the release's disparity script)
+MVSEC_DISPARITY = dict(steps=200_000, crop=(256, 320), batch_size=4)
+
+
 def get_recipe(name: str, **overrides) -> TrainConfig:
     """``TrainConfig`` of a named recipe with field overrides."""
     if name not in RECIPES:
         raise ValueError(f"unknown recipe {name!r} (known: {sorted(RECIPES)})")
-    return TrainConfig(**{**RECIPES[name], "recipe": name, **overrides})
+    base = dict(RECIPES[name])
+    if name == "mvsec" and overrides.get("mode") == "disparity":
+        base.update(MVSEC_DISPARITY)
+    return TrainConfig(**{**base, "recipe": name, **overrides})
 
 
 def parse_value(text: str) -> Any:

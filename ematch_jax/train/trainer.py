@@ -181,13 +181,27 @@ def _host(tree):
 
 # ------------------------------------------------------------------------------------------ data
 def default_data(cfg: TrainConfig, task: str, split: str):
-    """The DSEC-format dataset of ``task`` and ``split`` under ``cfg.data``."""
+    """The dataset of ``task`` and ``split`` under ``cfg.data``: DSEC-format, or an MVSEC folder (``cfg.mvsec_split``'s
+    protocol: ``train`` its training recordings at full size, ``val`` its test recordings, centre-cropped)."""
     from ematch_jax.data.dsec import dataset_class
 
     if not cfg.data:
         raise DataError("no training data given (--data DIR, a DSEC-format folder; `ematch-jax synth` writes one)")
     if not Path(cfg.data).is_dir():
         raise DataError(f"{cfg.data}: no such data folder")
+    from ematch_jax.data import mvsec
+
+    if mvsec.is_mvsec_folder(cfg.data):
+        if cfg.mvsec_split not in mvsec.SPLITS:
+            raise DataError(f"{cfg.data} is an MVSEC folder: give --split dt1|dt4 (flow) or split1|split3 (disparity)")
+        if mvsec.SPLITS[cfg.mvsec_split][0] != task:
+            raise DataError(f"{cfg.data}: MVSEC split {cfg.mvsec_split} is a {mvsec.SPLITS[cfg.mvsec_split][0]} "
+                            f"protocol; it has no {task} samples (unified training on MVSEC is not supported)")
+        if cfg.cache_dir:
+            raise DataError(f"{cfg.cache_dir}: voxel caches are DSEC-only; train on MVSEC without --cache-dir")
+        if split == "train":
+            return mvsec.open_split(cfg.data, cfg.mvsec_split, "train", bins=cfg.bins, crop=False)
+        return mvsec.open_split(cfg.data, cfg.mvsec_split, "test", bins=cfg.bins, crop=True)
     cls = dataset_class(task)
     return cls(cfg.data, split, bins=cfg.bins, cache_dir=cfg.cache_dir)
 
