@@ -72,12 +72,31 @@ def test_eval_mvsec_errors(tmp_path, mvsec_root, capsys):
     assert rc == 1 and "indoor_flying1_data.hdf5" in err and len(err.strip().splitlines()) == 1
 
 
+def test_train_loop_on_mvsec_with_validation(tmp_path, mvsec_root):
+    """The training loop on MVSEC samples (dt1: outdoor_day2 trains, indoor_flying1 validates), on the fast
+    stand-in network."""
+    from flax import nnx
+
+    from _train_standin import StandIn, forward
+    from ematch_jax.train import get_recipe
+    from ematch_jax.train.trainer import train
+
+    init = lambda cfg, seed: nnx.split(StandIn(rngs=nnx.Rngs(seed)))  # noqa: E731
+    cfg = get_recipe("tiny", mode="flow", data=str(mvsec_root), mvsec_split="dt1", workdir=str(tmp_path / "w"),
+                     steps=2, batch_size=2, crop=(64, 96), val_every=2, val_max_samples=2, ckpt_every=2,
+                     log_every=1, progress=False, compile_cache="", ckpt_async=False, tensorboard=False)
+    s = train(cfg, apply_fn=forward, init_fn=init)
+    assert s["steps"] == 2 and np.isfinite(s["final"]["flow/loss"]) and s["val"]["flow/EPE"] >= 0
+
+
+@pytest.mark.slow
 def test_train_two_steps_on_mvsec(tmp_path, mvsec_root, capsys):
     work = tmp_path / "w"
     rc = main(["train", "--data", str(mvsec_root), "--task", "flow", "--split", "dt1", "--recipe", "tiny",
                "--workdir", str(work), "--steps", "2", "--batch-size", "1", "--no-progress",
                *[a for kv in ("crop=64x64", "val_every=0", "ckpt_every=2", "log_every=1", "tensorboard=false",
-                              "compile_cache=", "ckpt_async=false", "model.num_blocks=1") for a in ("--set", kv)]])
+                              "compile_cache=", "ckpt_async=false", "model.num_blocks=1",
+                              "model.multi_scale=false", "model.groups=1") for a in ("--set", kv)]])
     assert rc == 0, capsys.readouterr().err
     run_cfg = json.loads((work / "config.json").read_text())
     assert run_cfg["train"]["mvsec_split"] == "dt1" and (work / "export" / "last").is_dir()

@@ -182,7 +182,8 @@ def _host(tree):
 # ------------------------------------------------------------------------------------------ data
 def default_data(cfg: TrainConfig, task: str, split: str):
     """The dataset of ``task`` and ``split`` under ``cfg.data``: DSEC-format, or an MVSEC folder (``cfg.mvsec_split``'s
-    protocol: ``train`` its training recordings at full size, ``val`` its test recordings, centre-cropped)."""
+    protocol: ``train`` its training recordings at full size, ``val`` those of its test recordings the folder holds,
+    centre-cropped)."""
     from ematch_jax.data.dsec import dataset_class
 
     if not cfg.data:
@@ -201,7 +202,10 @@ def default_data(cfg: TrainConfig, task: str, split: str):
             raise DataError(f"{cfg.cache_dir}: voxel caches are DSEC-only; train on MVSEC without --cache-dir")
         if split == "train":
             return mvsec.open_split(cfg.data, cfg.mvsec_split, "train", bins=cfg.bins, crop=False)
-        return mvsec.open_split(cfg.data, cfg.mvsec_split, "test", bins=cfg.bins, crop=True)
+        # validation is a training-time signal: the split's test recordings that the folder holds
+        have = set(mvsec.list_sequences(cfg.data))
+        tests = [s for s in mvsec.split_sequences(cfg.mvsec_split, "test") if s in have] or None
+        return mvsec.open_split(cfg.data, cfg.mvsec_split, "test", bins=cfg.bins, crop=True, sequences=tests)
     cls = dataset_class(task)
     return cls(cfg.data, split, bins=cfg.bins, cache_dir=cfg.cache_dir)
 
