@@ -112,3 +112,18 @@ def test_mvsec_recipe_follows_the_release(tmp_path, mvsec_root, capsys):
                      "dt4" if task == "flow" else "split3", "--workdir", str(tmp_path / task), "--print-config"]) == 0
         t = json.loads(capsys.readouterr().out)["train"]
         assert (t["crop"], t["batch_size"], t["steps"], t["lr"]) == (crop, batch, steps, 1e-4)
+
+
+def test_show_voxels_and_the_commands_that_do_not_read_mvsec(tmp_path, mvsec_root, tiny_model_dir, capsys):
+    out = tmp_path / "v.png"
+    assert main(["show-voxels", "--data", str(mvsec_root), "--split", "split1", "--frames", "3:5", "--index", "1",
+                 "--out", str(out)]) == 0
+    assert out.is_file() and "(256, 320, 15)" in capsys.readouterr().out
+    assert main(["show-voxels", "--data", str(mvsec_root), "--out", str(out)]) == 1
+    assert "dt1, dt4, split1, split3" in capsys.readouterr().err
+    assert main(["cache-voxels", "--data", str(mvsec_root), "--task", "flow", "--split", "train",
+                 "--out", str(tmp_path / "c")]) == 1
+    assert "MVSEC folder" in capsys.readouterr().err
+    assert main(["predict", "--checkpoint", str(tiny_model_dir), "--data", str(mvsec_root), "--task", "flow",
+                 "--out", str(tmp_path / "p")]) == 1
+    assert "MVSEC folder" in capsys.readouterr().err

@@ -32,6 +32,11 @@ def run(args) -> int:
     from ematch_jax.data.dsec import dataset_class, list_sequences
     from ematch_jax.errors import DataError, UserFacingError
 
+    from ematch_jax.data.mvsec import is_mvsec_folder
+
+    if is_mvsec_folder(args.data):
+        raise UserFacingError(f"{args.data}: an MVSEC folder; cache-voxels writes caches of DSEC-format folders only "
+                              "(eval, train and show-voxels voxelise MVSEC samples as they read them)")
     if args.bins < 1 or args.dt_ms < 1:
         raise UserFacingError(f"--bins and --dt-ms must be positive, got {args.bins}, {args.dt_ms}")
     tasks = ("flow", "disparity") if args.task == "both" else (args.task,)

@@ -90,6 +90,11 @@ def run_dsec(args) -> int:
     root = Path(args.data)
     if not root.is_dir():
         raise DataError(f"{root}: data directory not found")
+    from ematch_jax.data.mvsec import is_mvsec_folder
+
+    if is_mvsec_folder(root):
+        raise UserFacingError(f"{root}: an MVSEC folder; predict --data reads DSEC-format folders only (score a model "
+                              "on MVSEC with eval --data, or predict on voxels with --voxels)")
     out_dir = Path(args.out)
     if out_dir.suffix == ".npz":
         raise UserFacingError(f"--out {out_dir}: with --data, --out is a folder (one .npz per sample)")

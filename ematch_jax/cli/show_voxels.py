@@ -12,10 +12,14 @@ from ematch_jax.cli.options import task_help
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--data", required=True, metavar="DIR", help="DSEC-format root (real or synthetic)")
+    p.add_argument("--data", required=True, metavar="DIR",
+                   help="DSEC-format root or MVSEC folder (real or synthetic; the format is detected)")
     p.add_argument("--task", choices=("flow", "disparity"), default="flow",
                    help=task_help(("flow", "disparity"), "whose sample to draw (default flow)"))
-    p.add_argument("--split", default="train", help="train, val or test (default train)")
+    p.add_argument("--split", default=None,
+                   help="DSEC: train, val or test (default train); MVSEC: dt1, dt4, split1 or split3 (required; the "
+                        "task follows), its test recordings")
+    p.add_argument("--frames", metavar="A:B", help="MVSEC: samples [A, B) (image / depth frame numbers)")
     p.add_argument("--sequence", metavar="SEQ", help="only this sequence (index counts within it)")
     p.add_argument("--index", type=int, default=0, help="sample index (default 0)")
     p.add_argument("--bins", type=int, default=15, help="voxel bins (default 15)")
@@ -37,8 +41,19 @@ def run(args: argparse.Namespace) -> int:
         raise DataError(f"{data}: data directory not found")
     if args.bins < 1:
         raise UserFacingError(f"--bins must be >= 1, got {args.bins}")
-    cls = dataset_class(args.task)
-    ds = cls(data, args.split, sequences=[args.sequence] if args.sequence else None, bins=args.bins)
+    from ematch_jax.data import mvsec
+
+    if mvsec.is_mvsec_folder(data):
+        if args.split not in mvsec.SPLITS:
+            raise UserFacingError(f"{data} is an MVSEC folder: --split must be one of {', '.join(mvsec.SPLITS)}")
+        args.task = mvsec.SPLITS[args.split][0]
+        ds = mvsec.open_split(data, args.split, "test", sequences=[args.sequence] if args.sequence else None,
+                              frames=mvsec.parse_frames(args.frames), bins=args.bins)
+    else:
+        if args.frames:
+            raise UserFacingError("--frames is an MVSEC option")
+        cls = dataset_class(args.task)
+        ds = cls(data, args.split or "train", sequences=[args.sequence] if args.sequence else None, bins=args.bins)
     n = len(ds)
     if n == 0:
         raise DataError(f"{data}: no {args.task} samples in split {args.split!r}"
