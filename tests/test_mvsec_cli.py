@@ -46,6 +46,11 @@ def test_eval_constant_disparity(tmp_path, mvsec_root, capsys):
     assert rep["evaluated"]["constant_px"] == 12.5 and rep["evaluated"]["samples"] == 2
     assert set(rep["overall"]) >= {"1PE", "MAE", "mean_depth_error", "median_depth_error"}
     assert rep["overall"]["MAE"] > 0 and rep["evaluated"]["protocol"]["crop"] == [256, 320]
+    # a recording outside the split's list: outdoor_day2 with outdoor_day's fB
+    rc, rep = _eval(tmp_path, mvsec_root, "--split", "split3", "--baseline", "constant-disparity", "--constant", "9",
+                    "--sequence", "outdoor_day2", "--frames", "3:5")
+    assert rc == 0 and rep["evaluated"]["protocol"]["fB"] == {"outdoor_day2": 19.635287}
+    assert rep["evaluated"]["samples"] == 2 and "pixels" in rep["notes"]
     # the default constant: the training recordings of split1 (indoor_flying2, 3) are not in this folder
     rc, _ = _eval(tmp_path, mvsec_root, "--split", "split1", "--baseline", "constant-disparity")
     assert rc == 1 and "indoor_flying2_data.hdf5" in capsys.readouterr().err

@@ -305,7 +305,7 @@ def _run_mvsec(args: argparse.Namespace) -> int:
                       "x64": bool(args.x64), "ematch_jax_version": __version__,
                       "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
                       "seconds": round(result["seconds"], 3)},
-        **{k: result[k] for k in ("task", "convention", "overall", "sequences") if k in result},
+        **{k: result[k] for k in ("task", "columns", "convention", "overall", "sequences") if k in result},
         **({"notes": result["notes"]} if "notes" in result else {}),
         "frames": result["frames_detail"],
     }

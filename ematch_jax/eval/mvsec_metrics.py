@@ -32,6 +32,9 @@ MAX_FLOW_ERROR = 400.0
 
 CONVENTION = ("per frame: each metric on each sample, then the mean over a sequence's samples (the release's "
               "test scripts); overall = the mean over all samples of all sequences")
+DISPARITY_NOTE = ("pixels scored: valid ground truth (round(7 fB / depth) < 255 and the depth present; on outdoor "
+                  "recordings also rows above 193, the reader's mask; the release's test script, run on indoor "
+                  "recordings only, scores every finite ground-truth pixel, the same set there)")
 OUTLIER_NOTE = ("the release's test_mvsec_ematch_flow.py prints the dense outlier list as Outlier_sparse; "
                 "sparse.outlier here is the sparse value, release_prints_outlier_sparse what the release prints")
 
@@ -128,8 +131,9 @@ class MVSECAccumulator:
         out = {"task": self.task, "convention": CONVENTION,
                "overall": self._report([m for _, _, m in self.rows]),
                "sequences": {s: self._report(r) for s, r in seqs.items()}}
-        if self.task == "flow":
-            out["notes"] = {"sparse.outlier": OUTLIER_NOTE}
+        out["columns"] = ({"dense": list(FLOW_KEYS), "sparse": list(FLOW_KEYS)} if self.task == "flow"
+                          else list(DISPARITY_KEYS))
+        out["notes"] = {"sparse.outlier": OUTLIER_NOTE} if self.task == "flow" else {"pixels": DISPARITY_NOTE}
         return out
 
     def frames(self) -> list[dict[str, Any]]:

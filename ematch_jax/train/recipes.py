@@ -480,7 +480,9 @@ RECIPES: dict[str, dict[str, Any]] = {
     "tiny": dict(model_preset="tiny", steps=300, crop=(96, 128), batch_size=4, lr=4e-4, pct_start=0.05,
                  schedule_extra=0, log_every=10, ckpt_every=50, keep_last=2, val_every=100, val_max_samples=32),
     # the release's MVSEC runs (scripts/train/{flow,disparity}/mvsec_ematch_*.sh, train_mvsec_ematch_*.py): flow
-    # batch 8, 300k steps, 256x256 crops; disparity (see MVSEC_DISPARITY) batch 4, 200k steps, 256x320
+    # batch 8, 300k steps, 256x256 crops; disparity (see MVSEC_DISPARITY) batch 4, 200k steps, 256x320; AdamW
+    # lr 1e-4, OneCycle over steps + 10000. Their MVSEC augmentation has the DSEC one's constants and sparse resize
+    # (ematch_jax.data.augment, which the loader applies to MVSEC samples too)
     "mvsec": dict(model_preset="paper", steps=300_000, crop=(256, 256), batch_size=8, lr=1e-4, pct_start=0.01,
                   grad_clip=1.0, schedule_extra=None, log_every=100, ckpt_every=1000, val_every=10_000),
     "synthetic-cpu": dict(model_preset="tiny", steps=1800, crop=(128, 320), batch_size=2, lr=8e-4, pct_start=0.05,
