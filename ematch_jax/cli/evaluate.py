@@ -232,7 +232,8 @@ def _run_mvsec(args: argparse.Namespace) -> int:
     if args.baseline == "zero-flow" and task != "flow":
         raise UserFacingError(f"--baseline zero-flow needs a flow split (dt1, dt4), not {args.split}")
     if args.baseline == "constant-disparity" and task != "disparity":
-        raise UserFacingError(f"--baseline constant-disparity needs a disparity split (split1, split3), not {args.split}")
+        raise UserFacingError(f"--baseline constant-disparity needs a disparity split (split1, split3), "
+                              f"not {args.split}")
     if args.batch_size < 1:
         raise UserFacingError(f"--batch-size must be >= 1, got {args.batch_size}")
     if args.max_samples is not None and args.max_samples < 1:

@@ -252,7 +252,8 @@ def propagate_flow(read_flow, flow_ts: np.ndarray, t0: float, t1: float) -> np.n
 
 
 def flow_valid(flow: np.ndarray, seq: str) -> np.ndarray:
-    """The release's flow mask: ``||flow|| > 0`` and ``|u|, |v| < 1000``; outdoor rows from 193 invalid. ``(H, W)`` bool."""
+    """The release's flow mask: ``||flow|| > 0`` and ``|u|, |v| < 1000``; outdoor rows from 193 invalid.
+    ``(H, W, 2)`` -> ``(H, W)`` bool."""
     valid = (np.linalg.norm(flow, axis=2) > 0) & (np.abs(flow[..., 0]) < 1000) & (np.abs(flow[..., 1]) < 1000)
     if is_outdoor(seq):
         valid[OUTDOOR_FIRST_INVALID_ROW:, :] = False
