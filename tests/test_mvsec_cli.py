@@ -56,7 +56,7 @@ def test_eval_constant_disparity(tmp_path, mvsec_root, capsys):
     assert rc == 1 and "indoor_flying2_data.hdf5" in capsys.readouterr().err
 
 
-def test_eval_checkpoint(tmp_path, mvsec_root, tiny_model_dir):
+def test_eval_checkpoint(tmp_path, mvsec_root, tiny_model_dir, cached_predictors):
     rc, rep = _eval(tmp_path, mvsec_root, "--split", "dt1", "--checkpoint", str(tiny_model_dir), "--sequence",
                     "indoor_flying1", "--frames", "2:3")
     assert rc == 0 and rep["evaluated"]["samples"] == 1 and "checkpoint" in rep["evaluated"]
@@ -119,7 +119,7 @@ def test_mvsec_recipe_follows_the_release(tmp_path, mvsec_root, capsys):
         assert (t["crop"], t["batch_size"], t["steps"], t["lr"]) == (crop, batch, steps, 1e-4)
 
 
-def test_show_voxels_and_the_commands_that_do_not_read_mvsec(tmp_path, mvsec_root, tiny_model_dir, capsys):
+def test_show_voxels_and_cache_voxels(tmp_path, mvsec_root, capsys):
     out = tmp_path / "v.png"
     assert main(["show-voxels", "--data", str(mvsec_root), "--split", "split1", "--frames", "3:5", "--index", "1",
                  "--out", str(out)]) == 0
@@ -129,6 +129,15 @@ def test_show_voxels_and_the_commands_that_do_not_read_mvsec(tmp_path, mvsec_roo
     assert main(["cache-voxels", "--data", str(mvsec_root), "--task", "flow", "--split", "train",
                  "--out", str(tmp_path / "c")]) == 1
     assert "MVSEC folder" in capsys.readouterr().err
+
+
+def test_predict_on_mvsec(tmp_path, mvsec_root, tiny_model_dir, cached_predictors, capsys):
     assert main(["predict", "--checkpoint", str(tiny_model_dir), "--data", str(mvsec_root), "--task", "flow",
                  "--out", str(tmp_path / "p")]) == 1
-    assert "MVSEC folder" in capsys.readouterr().err
+    assert "--split must be one of dt1, dt4" in capsys.readouterr().err
+    assert main(["predict", "--checkpoint", str(tiny_model_dir), "--data", str(mvsec_root), "--task", "flow",
+                 "--split", "dt1", "--sequence", "indoor_flying1", "--frames", "2:3", "--no-progress",
+                 "--out", str(tmp_path / "p")]) == 0
+    with np.load(tmp_path / "p" / "indoor_flying1" / "000002.npz") as z:
+        assert z["flow"].shape == (256, 256, 2) and int(z["index"]) == 2
+    assert (tmp_path / "p" / "indoor_flying1" / "000002.png").is_file()

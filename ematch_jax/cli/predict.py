@@ -38,8 +38,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--voxels", metavar="IN.npz", help="npz with v0, v1 (B, H, W, bins)")
 
     g = parser.add_argument_group("DSEC mode")
-    g.add_argument("--data", metavar="DIR", help="DSEC-format root folder")
-    g.add_argument("--split", default="test", metavar="NAME", help="train, val or test (default test)")
+    g.add_argument("--data", metavar="DIR", help="DSEC-format root folder or MVSEC folder (detected)")
+    g.add_argument("--split", default="test", metavar="NAME",
+                   help="train, val or test (default test); MVSEC: dt1, dt4, split1 or split3")
+    g.add_argument("--frames", metavar="A:B", help="MVSEC: samples [A, B) of --sequence (image / depth frame numbers)")
     g.add_argument("--sequence", metavar="SEQ", help="sequence name (default: every sequence of the split)")
     g.add_argument("--max-samples", type=int, metavar="N", help="at most N samples per sequence")
     g.add_argument("--no-pictures", action="store_true", help="write the .npz predictions only, no pictures")

@@ -1,6 +1,9 @@
 """``ematch-jax predict`` on DSEC-format sequences and on raw event files (the arguments are declared in
 ``ematch_jax/cli/predict.py``, which dispatches here).
 
+MVSEC folders (detected) take ``--split dt1|dt4|split1|split3`` (the protocol's test samples and crop; ``--frames
+A:B`` picks samples of ``--sequence``), ids are image / depth frame numbers, and there is no flow-warp score.
+
 DSEC mode, ``--data DIR --split NAME [--sequence SEQ] --out DIR``: one prediction per ground-truth
 timestamp (train / val) or per row of the test CSV (test), written as
 
@@ -90,17 +93,26 @@ def run_dsec(args) -> int:
     root = Path(args.data)
     if not root.is_dir():
         raise DataError(f"{root}: data directory not found")
-    from ematch_jax.data.mvsec import is_mvsec_folder
+    from ematch_jax.data import mvsec
 
-    if is_mvsec_folder(root):
-        raise UserFacingError(f"{root}: an MVSEC folder; predict --data reads DSEC-format folders only (score a model "
-                              "on MVSEC with eval --data, or predict on voxels with --voxels)")
+    is_mvsec = mvsec.is_mvsec_folder(root)
+    if is_mvsec:
+        if args.split not in mvsec.SPLITS or mvsec.SPLITS[args.split][0] != args.task:
+            ok = [k for k, v in mvsec.SPLITS.items() if v[0] == args.task]
+            raise UserFacingError(f"{root} is an MVSEC folder: --split must be one of {', '.join(ok)} for --task "
+                                  f"{args.task}" + (f", got {args.split!r}" if args.split else ""))
+    elif getattr(args, "frames", None):
+        raise UserFacingError("--frames is an MVSEC option")
     out_dir = Path(args.out)
     if out_dir.suffix == ".npz":
         raise UserFacingError(f"--out {out_dir}: with --data, --out is a folder (one .npz per sample)")
     predictor = _load_predictor(args)
     sequences = [args.sequence] if getattr(args, "sequence", None) else None
-    dataset = _open_dataset(args.task, root, args.split, sequences, predictor.cfg.bins)
+    if is_mvsec:  # the protocol's test samples (its crop), or --frames of --sequence
+        dataset = mvsec.open_split(root, args.split, "test", sequences=sequences,
+                                   frames=mvsec.parse_frames(getattr(args, "frames", None)), bins=predictor.cfg.bins)
+    else:
+        dataset = _open_dataset(args.task, root, args.split, sequences, predictor.cfg.bins)
     if len(dataset) == 0:
         what = f"sequence {args.sequence!r}" if sequences else "any sequence"
         raise DataError(f"{root}: no {args.task} samples for {what} in split {args.split!r}")
@@ -163,7 +175,7 @@ def run_dsec(args) -> int:
                     record[k] = int(_scalar(item[k]))
             if all_preds:
                 arrays["preds"] = np.asarray(res["preds"])[:, 0].astype(np.float32)
-            if args.task == "flow":  # a quality score without ground truth (test split, own data)
+            if args.task == "flow" and not is_mvsec:  # a quality score without ground truth (test split, own data)
                 from ematch_jax.eval.warp_score import json_score, sample_flow_warp_score
 
                 score = sample_flow_warp_score(dataset, i, pred)
@@ -185,7 +197,7 @@ def run_dsec(args) -> int:
         doc = {"checkpoint": str(resolve_model_dir(args.checkpoint).resolve()), "checkpoint_parameters": predictor.fingerprint(),
                "data": str(root.resolve()), "split": args.split, "sequence": seq, "task": args.task,
                "samples": records}
-        if args.task == "flow":
+        if args.task == "flow" and not is_mvsec:
             from ematch_jax.eval.warp_score import DEFINITION, summarize_scores
 
             doc["flow_warp_score"] = {**summarize_scores([r["flow_warp_score"] for r in records]),
