@@ -282,3 +282,26 @@ def test_synthetic_mvsec_round_trip(synth_root):
     assert ok.mean() > 0.5
     assert np.median(np.linalg.norm(item["flow"][ok] - exact[ok], axis=-1)) < 0.5
     assert item["v0"].any() and item["v1"].any() and item["events"].any()
+
+
+@pytest.mark.parametrize("split", ["dt1", "dt4", "split1"])
+def test_eval_command_gives_the_release_sequence_means(tmp_path, root, release, split):
+    """``ematch-jax eval`` on the fixture: the release's per-sequence numbers (the mean of its per-frame rows) for the
+    zero-flow / constant-10 prediction."""
+    from ematch_jax.cli import main
+
+    flow = split.startswith("dt")
+    nums = release[f"flow_{split}_image_numbers" if flow else "disp_depth_numbers"]
+    a, b = _range(nums)
+    out = tmp_path / "m.json"
+    base = ["--baseline", "zero-flow"] if flow else ["--baseline", "constant-disparity=10"]
+    assert main(["eval", "--data", str(root), "--split", split, "--sequence", SEQ, "--frames", f"{a}:{b}",
+                 "--out", str(out), "--no-progress", *base]) == 0
+    rep = json.loads(out.read_text())["sequences"][SEQ]
+    if flow:
+        want = release[f"flow_{split}_metrics_zero_then_pred"][:, :10].mean(0)
+        got = [rep[part][k] for part in ("dense", "sparse") for k in MM.FLOW_KEYS]
+    else:
+        want = release["disp_metrics_const10_then_pred"][:, :4].mean(0)
+        got = [rep[k] for k in MM.DISPARITY_KEYS]
+    assert _rel(got, want).max() < 1e-4, (got, want)
