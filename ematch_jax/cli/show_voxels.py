@@ -52,8 +52,9 @@ def run(args: argparse.Namespace) -> int:
     else:
         if args.frames:
             raise UserFacingError("--frames is an MVSEC option")
+        args.split = args.split or "train"
         cls = dataset_class(args.task)
-        ds = cls(data, args.split or "train", sequences=[args.sequence] if args.sequence else None, bins=args.bins)
+        ds = cls(data, args.split, sequences=[args.sequence] if args.sequence else None, bins=args.bins)
     n = len(ds)
     if n == 0:
         raise DataError(f"{data}: no {args.task} samples in split {args.split!r}"

@@ -366,7 +366,8 @@ class MVSECRecording:
             return lo
 
     def rectification_map(self, camera: str) -> np.ndarray:
-        key = str(self.calib_path.resolve()) if self.calib_path.exists() else str(self.calib_path)
+        st = self.calib_path.stat()  # a replaced zip is read again
+        key = f"{self.calib_path.resolve()} {st.st_size} {st.st_mtime_ns}"
         with self._maps_lock:
             if key not in self._maps_cache:
                 self._maps_cache[key] = read_rectification_maps(self.calib_path)
