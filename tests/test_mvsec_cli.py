@@ -94,6 +94,33 @@ def test_train_loop_on_mvsec_with_validation(tmp_path, mvsec_root):
     assert s["steps"] == 2 and np.isfinite(s["final"]["flow/loss"]) and s["val"]["flow/EPE"] >= 0
 
 
+def test_unified_train_loop_on_mvsec(tmp_path, mvsec_root):
+    """Unified, as the release's dt1 config: flow dt1 and disparity (22 ms windows), both on outdoor_day2."""
+    from flax import nnx
+
+    from _train_standin import StandIn, forward
+    from ematch_jax.train import get_recipe
+    from ematch_jax.train.trainer import train
+
+    init = lambda cfg, seed: nnx.split(StandIn(rngs=nnx.Rngs(seed)))  # noqa: E731
+    cfg = get_recipe("tiny", mode="unified", data=str(mvsec_root), mvsec_split="dt1", workdir=str(tmp_path / "u"),
+                     steps=2, batch_size=1, crop=(32, 64), val_every=0, ckpt_every=2, log_every=1, progress=False,
+                     compile_cache="", ckpt_async=False, tensorboard=False)
+    s = train(cfg, apply_fn=forward, init_fn=init)
+    assert s["steps"] == 2 and np.isfinite(s["final"]["flow/loss"]) and np.isfinite(s["final"]["disparity/loss"])
+
+
+def test_unified_training_sets_follow_the_release(mvsec_root):
+    from ematch_jax.data import mvsec as M
+
+    d = M.unified_training_set(mvsec_root, "dt1", "disparity", crop=False)
+    assert d.sequences == ["outdoor_day2"] and d.window_s == 0.022 and len(d) > 0
+    item = d[0]
+    assert item["v0"].shape == (260, 346, 15) and not item["valid"][193:].any()  # outdoor rows
+    f = M.unified_training_set(mvsec_root, "dt4", "flow", crop=False)
+    assert f.dt == 4 and f.sequences == ["outdoor_day2"]
+
+
 @pytest.mark.slow
 def test_train_two_steps_on_mvsec(tmp_path, mvsec_root, capsys):
     work = tmp_path / "w"
@@ -105,16 +132,19 @@ def test_train_two_steps_on_mvsec(tmp_path, mvsec_root, capsys):
     assert rc == 0, capsys.readouterr().err
     run_cfg = json.loads((work / "config.json").read_text())
     assert run_cfg["train"]["mvsec_split"] == "dt1" and (work / "export" / "last").is_dir()
-    # the training recordings of dt1 (outdoor_day2) came from the folder's ranges; unified is refused
-    rc = main(["train", "--data", str(mvsec_root), "--task", "unified", "--split", "dt1", "--recipe", "tiny",
+    # a flow split cannot train disparity
+    rc = main(["train", "--data", str(mvsec_root), "--task", "disparity", "--split", "dt1", "--recipe", "tiny",
                "--workdir", str(tmp_path / "u"), "--steps", "2", "--no-progress"])
-    assert rc == 1 and "unified" in capsys.readouterr().err
+    assert rc == 1 and "no disparity training samples" in capsys.readouterr().err
 
 
 def test_mvsec_recipe_follows_the_release(tmp_path, mvsec_root, capsys):
-    for task, crop, batch, steps in (("flow", [256, 256], 8, 300000), ("disparity", [256, 320], 4, 200000)):
-        assert main(["train", "--data", str(mvsec_root), "--task", task, "--recipe", "mvsec", "--split",
-                     "dt4" if task == "flow" else "split3", "--workdir", str(tmp_path / task), "--print-config"]) == 0
+    for task, split, crop, batch, steps in (("flow", "dt4", [256, 256], 8, 300000),
+                                            ("disparity", "split3", [256, 320], 4, 200000),
+                                            ("unified", "dt1", [256, 256], 6, 200000),
+                                            ("unified", "split1", [256, 320], 6, 200000)):
+        assert main(["train", "--data", str(mvsec_root), "--task", task, "--recipe", "mvsec", "--split", split,
+                     "--workdir", str(tmp_path / task), "--print-config"]) == 0
         t = json.loads(capsys.readouterr().out)["train"]
         assert (t["crop"], t["batch_size"], t["steps"], t["lr"]) == (crop, batch, steps, 1e-4)
 

@@ -296,7 +296,7 @@ def _run_mvsec(args: argparse.Namespace) -> int:
         "sample_ranges": {s: list(r) for s, r in dataset.ranges.items()},
         "sample_numbers": "image numbers" if task == "flow" else "depth frame numbers",
         "crop": list(dataset.crop_size),
-        **({"dt_images": dt} if task == "flow" else {"window_s": mvsec.DISPARITY_WINDOW_S,
+        **({"dt_images": dt} if task == "flow" else {"window_s": dataset.window_s,
                                                      "fB": {s: r.fb for s, r in dataset.recordings.items()}}),
     }
     report = {

@@ -565,11 +565,19 @@ class MVSECFlow(_MVSECBase):
 class MVSECDisparity(_MVSECBase):
     """Disparity samples of the ``split1`` / ``split3`` protocol (see the module docstring); ``frames=(A, B)`` picks
     depth frame numbers ``[A, B)``. ``disparity`` is 0 where invalid (``valid`` False), ``fb`` the sequence's
-    focal length x baseline."""
+    focal length x baseline. ``window_s``: the events before each depth frame (0.1 s; the release's unified
+    training on outdoor_day2 uses 0.022 / 0.088 s, :data:`UNIFIED_TRAINING`)."""
 
     task = "disparity"
     crop_size = DISPARITY_CROP
     cameras = ("left", "right")
+
+    def __init__(self, root, split: str, part: str = "test", sequences=None, frames=None, bins: int = 15,
+                 crop: bool = True, window_s: float = DISPARITY_WINDOW_S):
+        if not window_s > 0:
+            raise DataError(f"disparity window must be positive, got {window_s} s")
+        self.window_s = float(window_s)
+        super().__init__(root, split, part, sequences=sequences, frames=frames, bins=bins, crop=crop)
 
     def _protocol_range(self, seq):
         r = (DISPARITY_TEST_FRAMES if self.part == "test" else DISPARITY_TRAIN_FRAMES).get(seq)
@@ -598,7 +606,7 @@ class MVSECDisparity(_MVSECBase):
     def sample(self, seq, no):
         rec = self.recordings[seq]
         t1 = float(rec.small("gt", "davis/left/depth_image_rect_ts")[no])
-        t0 = t1 - DISPARITY_WINDOW_S
+        t0 = t1 - self.window_s
         voxels = []
         for cam in ("left", "right"):
             a, b = rec.search_time(cam, t0), rec.search_time(cam, t1)
@@ -607,6 +615,30 @@ class MVSECDisparity(_MVSECBase):
         d, valid = self._disparity(seq, no)
         return {"v0": voxels[0], "v1": voxels[1], "disparity": d, "valid": valid, "fb": np.float64(rec.fb),
                 "t_us": np.int64(round(t1 * 1e6))}
+
+
+#: the release's unified MVSEC training (``datasets/configs_dataset/ematch/unified/mvsec_train/``): per protocol,
+#: ``task -> (split whose sample ranges apply, training recordings, disparity window s)``
+UNIFIED_TRAINING = {
+    "dt1": {"flow": ("dt1", ("outdoor_day2",), None), "disparity": ("split1", ("outdoor_day2",), 0.022)},
+    "dt4": {"flow": ("dt4", ("outdoor_day2",), None), "disparity": ("split1", ("outdoor_day2",), 0.088)},
+    "split1": {"flow": ("dt4", ("indoor_flying2", "indoor_flying3"), None),
+               "disparity": ("split1", ("indoor_flying2", "indoor_flying3"), DISPARITY_WINDOW_S)},
+    "split3": {"flow": ("dt4", ("indoor_flying1", "indoor_flying2"), None),
+               "disparity": ("split3", ("indoor_flying1", "indoor_flying2"), DISPARITY_WINDOW_S)},
+}
+
+
+def unified_training_set(root, split: str, task: str, **kw):
+    """The ``task`` samples of the release's unified training for protocol ``split`` (:data:`UNIFIED_TRAINING`):
+    e.g. ``dt1``: flow dt1 and disparity with a 22 ms window, both on outdoor_day2; ``split1``: disparity split1 and
+    flow dt4, both on indoor_flying2-3."""
+    if split not in UNIFIED_TRAINING:
+        raise DataError(f"unknown MVSEC split {split!r}; expected one of {', '.join(UNIFIED_TRAINING)}")
+    label, seqs, window = UNIFIED_TRAINING[split][task]
+    if task == "flow":
+        return MVSECFlow(root, label, "train", sequences=seqs, **kw)
+    return MVSECDisparity(root, label, "train", sequences=seqs, window_s=window, **kw)
 
 
 def dataset_class(task: str):

@@ -491,8 +491,10 @@ RECIPES: dict[str, dict[str, Any]] = {
 }
 
 
-#: what the ``mvsec`` recipe changes for ``mode="disparity"`` (the release's disparity script)
+#: what the ``mvsec`` recipe changes for ``mode="disparity"`` (the release's disparity script) and ``"unified"``
+#: (scripts/train/unified/mvsec_ematch.sh: batch 6, 200k steps; crops of its configs, 256x320 for split1/3)
 MVSEC_DISPARITY = dict(steps=200_000, crop=(256, 320), batch_size=4)
+MVSEC_UNIFIED = dict(steps=200_000, crop=(256, 256), batch_size=6)
 
 
 def get_recipe(name: str, **overrides) -> TrainConfig:
@@ -502,6 +504,10 @@ def get_recipe(name: str, **overrides) -> TrainConfig:
     base = dict(RECIPES[name])
     if name == "mvsec" and overrides.get("mode") == "disparity":
         base.update(MVSEC_DISPARITY)
+    elif name == "mvsec" and overrides.get("mode") == "unified":
+        base.update(MVSEC_UNIFIED)
+        if str(overrides.get("mvsec_split", "")).startswith("split"):
+            base["crop"] = (256, 320)
     return TrainConfig(**{**base, "recipe": name, **overrides})
 
 

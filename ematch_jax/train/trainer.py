@@ -182,8 +182,9 @@ def _host(tree):
 # ------------------------------------------------------------------------------------------ data
 def default_data(cfg: TrainConfig, task: str, split: str):
     """The dataset of ``task`` and ``split`` under ``cfg.data``: DSEC-format, or an MVSEC folder (``cfg.mvsec_split``'s
-    protocol: ``train`` its training recordings at full size, ``val`` those of its test recordings the folder holds,
-    centre-cropped)."""
+    protocol: ``train`` its training recordings at full size (unified: both tasks as the release's unified MVSEC
+    configs, ``mvsec.UNIFIED_TRAINING``), ``val`` those of its test recordings the folder holds, centre-cropped;
+    the other task of a unified run has no MVSEC validation)."""
     from ematch_jax.data.dsec import dataset_class
 
     if not cfg.data:
@@ -195,13 +196,18 @@ def default_data(cfg: TrainConfig, task: str, split: str):
     if mvsec.is_mvsec_folder(cfg.data):
         if cfg.mvsec_split not in mvsec.SPLITS:
             raise DataError(f"{cfg.data} is an MVSEC folder: give --split dt1|dt4 (flow) or split1|split3 (disparity)")
-        if mvsec.SPLITS[cfg.mvsec_split][0] != task:
-            raise DataError(f"{cfg.data}: MVSEC split {cfg.mvsec_split} is a {mvsec.SPLITS[cfg.mvsec_split][0]} "
-                            f"protocol; it has no {task} samples (unified training on MVSEC is not supported)")
         if cfg.cache_dir:
             raise DataError(f"{cfg.cache_dir}: voxel caches are DSEC-only; train on MVSEC without --cache-dir")
+        own = mvsec.SPLITS[cfg.mvsec_split][0]
         if split == "train":
+            if cfg.mode == "unified":  # the release's unified configs: both tasks on the protocol's recordings
+                return mvsec.unified_training_set(cfg.data, cfg.mvsec_split, task, bins=cfg.bins, crop=False)
+            if own != task:
+                raise DataError(f"{cfg.data}: MVSEC split {cfg.mvsec_split} is a {own} protocol; it has no {task} "
+                                "training samples")
             return mvsec.open_split(cfg.data, cfg.mvsec_split, "train", bins=cfg.bins, crop=False)
+        if own != task:
+            raise DataError(f"MVSEC split {cfg.mvsec_split} has no {task} test recordings")
         # validation is a training-time signal: the split's test recordings that the folder holds
         have = set(mvsec.list_sequences(cfg.data))
         tests = [s for s in mvsec.split_sequences(cfg.mvsec_split, "test") if s in have] or None
