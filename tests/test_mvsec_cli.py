@@ -147,6 +147,11 @@ def test_mvsec_recipe_follows_the_release(tmp_path, mvsec_root, capsys):
                      "--workdir", str(tmp_path / task), "--print-config"]) == 0
         t = json.loads(capsys.readouterr().out)["train"]
         assert (t["crop"], t["batch_size"], t["steps"], t["lr"]) == (crop, batch, steps, 1e-4)
+    from ematch_jax.train import get_recipe
+
+    for mode in ("flow", "disparity", "unified"):  # the release's OneCycle runs over num_steps + 10000 in all three
+        cfg = get_recipe("mvsec", mode=mode, mvsec_split="dt1" if mode != "disparity" else "split1")
+        assert cfg.schedule_total == cfg.steps + 10_000
 
 
 def test_show_voxels_and_cache_voxels(tmp_path, mvsec_root, capsys):

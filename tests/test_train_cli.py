@@ -17,7 +17,7 @@ def test_recipes_match_the_release():
     assert s1.schedule_total == 410_000 and s1.replace(mode="unified").schedule_total == 420_000
     assert (s1.weight_decay, s1.grad_clip, s1.gamma) == (0.01, 1.0, 0.8)
     tiny = get_recipe("tiny")
-    assert tiny.model_preset == "tiny" and tiny.schedule_total == tiny.steps and set(RECIPES) == {"paper-stage1", "paper-stage2", "tiny", "synthetic-cpu"}
+    assert tiny.model_preset == "tiny" and tiny.schedule_total == tiny.steps and set(RECIPES) == {"paper-stage1", "paper-stage2", "tiny", "synthetic-cpu", "mvsec"}
     assert get_recipe("tiny", mode="unified").model_config().tasks == ("flow", "disparity")
     assert get_recipe("tiny", mode="disparity").model_config().tasks == ("disparity",)
 

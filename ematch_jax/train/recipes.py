@@ -494,7 +494,7 @@ RECIPES: dict[str, dict[str, Any]] = {
 #: what the ``mvsec`` recipe changes for ``mode="disparity"`` (the release's disparity script) and ``"unified"``
 #: (scripts/train/unified/mvsec_ematch.sh: batch 6, 200k steps; crops of its configs, 256x320 for split1/3)
 MVSEC_DISPARITY = dict(steps=200_000, crop=(256, 320), batch_size=4)
-MVSEC_UNIFIED = dict(steps=200_000, crop=(256, 256), batch_size=6)
+MVSEC_UNIFIED = dict(steps=200_000, crop=(256, 256), batch_size=6, schedule_extra=10_000)  # its OneCycle: +10k
 
 
 def get_recipe(name: str, **overrides) -> TrainConfig:
