@@ -11,13 +11,13 @@ import sys
 # name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("ematch_jax.cli.demo", "synthesise data, train the tiny unified model, evaluate, draw pictures"),
-    "synth": ("ematch_jax.cli.synth", "write synthetic DSEC-format stereo event sequences"),
-    "show-voxels": ("ematch_jax.cli.show_voxels", "draw the voxel grids of one DSEC-format sample"),
+    "synth": ("ematch_jax.cli.synth", "write synthetic DSEC-format (or, --format mvsec, MVSEC-format) stereo event data"),
+    "show-voxels": ("ematch_jax.cli.show_voxels", "draw the voxel grids of one DSEC-format or MVSEC sample"),
     "cache-voxels": ("ematch_jax.cli.cache_voxels", "precompute voxel grids of a DSEC-format set"),
     "import-official": ("ematch_jax.cli.import_official", "convert a released PyTorch .pth to an Orbax checkpoint (no torch)"),
     "predict": ("ematch_jax.cli.predict", "run a checkpoint on voxels, a DSEC sequence, a raw events.h5 or a whole recording"),
     "train": ("ematch_jax.cli.train", "train flow, disparity or unified models"),
-    "eval": ("ematch_jax.cli.evaluate", "evaluate a checkpoint on a DSEC-format split"),
+    "eval": ("ematch_jax.cli.evaluate", "evaluate a checkpoint on a DSEC-format split or an MVSEC protocol (dt1, dt4, split1, split3)"),
     "submit": ("ematch_jax.cli.submit", "write a DSEC test-set submission"),
     "check-submission": ("ematch_jax.cli.check_submission", "check a DSEC submission against the benchmark's rules"),
     "export": ("ematch_jax.cli.export", "export a checkpoint's network for use without the model code (jax.export for CPU and CUDA, or ONNX)"),

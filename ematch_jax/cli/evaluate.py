@@ -26,7 +26,18 @@ from ematch_jax.cli.options import add_ops_argument, ops_from_args, task_help
 from ematch_jax.io.files import write_json_atomic
 
 
+MVSEC_EPILOG = (
+    "MVSEC (the release's protocols): dt1 / dt4 flow on indoor_flying1-3 [314, 2199 - dt) and outdoor_day1 "
+    "[10167, 10954 - dt) (image numbers), voxels of the raw left events of images no-dt..no and no..no+dt, ground "
+    "truth flow_dist propagated from image no to no+dt, valid where non-zero and below 1000 (outdoor: rows from 193 "
+    "invalid, rows 0:190 scored), centre crop 256x256; EPE, 1PE, 2PE, 3PE, outlier (> 3 px and > 5 %), dense and "
+    "sparse (pixels with events). split1 / split3 disparity on indoor_flying1 [140, 1201] / indoor_flying3 [73, 1616] "
+    "(depth frames), rectified events of each camera in the 100 ms before the frame, disparity round(7 fB / depth) / 7 "
+    "(invalid >= 255), centre crop 256x320; 1PE, MAE, mean and median depth error. All averaged per frame.")
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.epilog = MVSEC_EPILOG
     p.add_argument("--checkpoint", metavar="DIR",
                    help="model directory (import-official output or a training export)")
     p.add_argument("--baseline", type=_baseline, metavar="NAME",
