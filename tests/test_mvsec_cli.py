@@ -11,10 +11,18 @@ from ematch_jax.cli import main
 
 @pytest.fixture(scope="module")
 def mvsec_root(tmp_path_factory):
+    """A synthetic MVSEC folder: indoor_flying1 simulated, and outdoor_day2 (dt1's training recording) the same files
+    under the outdoor name (so outdoor_day's fB and row masks apply), linked rather than simulated twice."""
     out = tmp_path_factory.mktemp("mvsec_cli") / "MVSEC"
-    assert main(["synth", str(out), "--format", "mvsec", "--recordings", "indoor_flying1", "outdoor_day2",
-                 "--duration-s", "0.45",
+    assert main(["synth", str(out), "--format", "mvsec", "--recordings", "indoor_flying1", "--duration-s", "0.45",
                  "--seed", "1", "--no-progress"]) == 0
+    d = out / "data_hdf5"
+    for part in ("data", "gt"):
+        (d / f"outdoor_day2_{part}.hdf5").symlink_to(d / f"indoor_flying1_{part}.hdf5")
+    (d / "outdoor_day_calib.zip").symlink_to(d / "indoor_flying_calib.zip")
+    ranges = json.loads((out / "ematch_mvsec_ranges.json").read_text())
+    ranges["outdoor_day2"] = ranges["indoor_flying1"]
+    (out / "ematch_mvsec_ranges.json").write_text(json.dumps(ranges))
     return out
 
 
@@ -56,11 +64,22 @@ def test_eval_constant_disparity(tmp_path, mvsec_root, capsys):
     assert rc == 1 and "indoor_flying2_data.hdf5" in capsys.readouterr().err
 
 
-def test_eval_checkpoint(tmp_path, mvsec_root, tiny_model_dir, cached_predictors):
+@pytest.mark.slow
+def test_eval_and_predict_with_a_checkpoint(tmp_path, mvsec_root, tiny_model_dir, cached_predictors, capsys):
     rc, rep = _eval(tmp_path, mvsec_root, "--split", "dt1", "--checkpoint", str(tiny_model_dir), "--sequence",
                     "indoor_flying1", "--frames", "2:3")
     assert rc == 0 and rep["evaluated"]["samples"] == 1 and "checkpoint" in rep["evaluated"]
     assert np.isfinite(rep["overall"]["dense"]["EPE"])
+    # predict on the same protocol sample (the compiled predictor is reused)
+    assert main(["predict", "--checkpoint", str(tiny_model_dir), "--data", str(mvsec_root), "--task", "flow",
+                 "--out", str(tmp_path / "p")]) == 1
+    assert "--split must be one of dt1, dt4" in capsys.readouterr().err
+    assert main(["predict", "--checkpoint", str(tiny_model_dir), "--data", str(mvsec_root), "--task", "flow",
+                 "--split", "dt1", "--sequence", "indoor_flying1", "--frames", "2:3", "--no-progress",
+                 "--out", str(tmp_path / "p")]) == 0
+    with np.load(tmp_path / "p" / "indoor_flying1" / "000002.npz") as z:
+        assert z["flow"].shape == (256, 256, 2) and int(z["index"]) == 2
+    assert (tmp_path / "p" / "indoor_flying1" / "000002.png").is_file()
 
 
 def test_eval_mvsec_errors(tmp_path, mvsec_root, capsys):
@@ -165,14 +184,3 @@ def test_show_voxels_and_cache_voxels(tmp_path, mvsec_root, capsys):
                  "--out", str(tmp_path / "c")]) == 1
     assert "MVSEC folder" in capsys.readouterr().err
 
-
-def test_predict_on_mvsec(tmp_path, mvsec_root, tiny_model_dir, cached_predictors, capsys):
-    assert main(["predict", "--checkpoint", str(tiny_model_dir), "--data", str(mvsec_root), "--task", "flow",
-                 "--out", str(tmp_path / "p")]) == 1
-    assert "--split must be one of dt1, dt4" in capsys.readouterr().err
-    assert main(["predict", "--checkpoint", str(tiny_model_dir), "--data", str(mvsec_root), "--task", "flow",
-                 "--split", "dt1", "--sequence", "indoor_flying1", "--frames", "2:3", "--no-progress",
-                 "--out", str(tmp_path / "p")]) == 0
-    with np.load(tmp_path / "p" / "indoor_flying1" / "000002.npz") as z:
-        assert z["flow"].shape == (256, 256, 2) and int(z["index"]) == 2
-    assert (tmp_path / "p" / "indoor_flying1" / "000002.png").is_file()
