@@ -1,0 +1,186 @@
+"""``ematch-jax synth --format mvsec`` and ``eval`` on an MVSEC folder (checkpoint and both baselines), in process."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from ematch_jax.cli import main
+
+
+@pytest.fixture(scope="module")
+def mvsec_root(tmp_path_factory):
+    """A synthetic MVSEC folder: indoor_flying1 simulated, and outdoor_day2 (dt1's training recording) the same files
+    under the outdoor name (so outdoor_day's fB and row masks apply), linked rather than simulated twice."""
+    out = tmp_path_factory.mktemp("mvsec_cli") / "MVSEC"
+    assert main(["synth", str(out), "--format", "mvsec", "--recordings", "indoor_flying1", "--duration-s", "0.45",
+                 "--seed", "1", "--no-progress"]) == 0
+    d = out / "data_hdf5"
+    for part in ("data", "gt"):
+        (d / f"outdoor_day2_{part}.hdf5").symlink_to(d / f"indoor_flying1_{part}.hdf5")
+    (d / "outdoor_day_calib.zip").symlink_to(d / "indoor_flying_calib.zip")
+    ranges = json.loads((out / "ematch_mvsec_ranges.json").read_text())
+    ranges["outdoor_day2"] = ranges["indoor_flying1"]
+    (out / "ematch_mvsec_ranges.json").write_text(json.dumps(ranges))
+    return out
+
+
+def _eval(tmp_path, root, *extra):
+    out = tmp_path / "m.json"
+    rc = main(["eval", "--data", str(root), "--out", str(out), "--no-progress", *extra])
+    return rc, (json.loads(out.read_text()) if rc == 0 else None)
+
+
+def test_eval_zero_flow_and_frames(tmp_path, mvsec_root):
+    rc, rep = _eval(tmp_path, mvsec_root, "--split", "dt4", "--baseline", "zero-flow", "--sequence", "indoor_flying1",
+                    "--frames", "5:8")
+    assert rc == 0
+    ev = rep["evaluated"]
+    assert ev["format"] == "mvsec" and ev["task"] == "flow" and ev["samples"] == 3
+    assert ev["protocol"]["sample_ranges"] == {"indoor_flying1": [5, 8]} and ev["protocol"]["crop"] == [256, 256]
+    for part in ("dense", "sparse"):
+        assert set(rep["overall"][part]) == {"EPE", "1PE", "2PE", "3PE", "outlier"}
+        assert rep["overall"][part]["EPE"] > 0
+    assert rep["sequences"]["indoor_flying1"]["dense"]["EPE"] == pytest.approx(rep["overall"]["dense"]["EPE"])
+    assert "sparse.outlier" in rep["notes"] and len(rep["frames"]) == 3
+    assert [f["frame"] for f in rep["frames"]] == [5, 6, 7]
+
+
+def test_eval_constant_disparity(tmp_path, mvsec_root, capsys):
+    rc, rep = _eval(tmp_path, mvsec_root, "--split", "split1", "--baseline", "constant-disparity=12.5",
+                    "--max-samples", "2")
+    assert rc == 0
+    assert rep["evaluated"]["constant_px"] == 12.5 and rep["evaluated"]["samples"] == 2
+    assert set(rep["overall"]) >= {"1PE", "MAE", "mean_depth_error", "median_depth_error"}
+    assert rep["overall"]["MAE"] > 0 and rep["evaluated"]["protocol"]["crop"] == [256, 320]
+    # a recording outside the split's list: outdoor_day2 with outdoor_day's fB
+    rc, rep = _eval(tmp_path, mvsec_root, "--split", "split3", "--baseline", "constant-disparity", "--constant", "9",
+                    "--sequence", "outdoor_day2", "--frames", "3:5")
+    assert rc == 0 and rep["evaluated"]["protocol"]["fB"] == {"outdoor_day2": 19.635287}
+    assert rep["evaluated"]["samples"] == 2 and "pixels" in rep["notes"]
+    # the default constant: the training recordings of split1 (indoor_flying2, 3) are not in this folder
+    rc, _ = _eval(tmp_path, mvsec_root, "--split", "split1", "--baseline", "constant-disparity")
+    assert rc == 1 and "indoor_flying2_data.hdf5" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_eval_and_predict_with_a_checkpoint(tmp_path, mvsec_root, tiny_model_dir, cached_predictors, capsys):
+    rc, rep = _eval(tmp_path, mvsec_root, "--split", "dt1", "--checkpoint", str(tiny_model_dir), "--sequence",
+                    "indoor_flying1", "--frames", "2:3")
+    assert rc == 0 and rep["evaluated"]["samples"] == 1 and "checkpoint" in rep["evaluated"]
+    assert np.isfinite(rep["overall"]["dense"]["EPE"])
+    # predict on the same protocol sample (the compiled predictor is reused)
+    assert main(["predict", "--checkpoint", str(tiny_model_dir), "--data", str(mvsec_root), "--task", "flow",
+                 "--out", str(tmp_path / "p")]) == 1
+    assert "--split must be one of dt1, dt4" in capsys.readouterr().err
+    assert main(["predict", "--checkpoint", str(tiny_model_dir), "--data", str(mvsec_root), "--task", "flow",
+                 "--split", "dt1", "--sequence", "indoor_flying1", "--frames", "2:3", "--no-progress",
+                 "--out", str(tmp_path / "p")]) == 0
+    with np.load(tmp_path / "p" / "indoor_flying1" / "000002.npz") as z:
+        assert z["flow"].shape == (256, 256, 2) and int(z["index"]) == 2
+    assert (tmp_path / "p" / "indoor_flying1" / "000002.png").is_file()
+
+
+def test_eval_mvsec_errors(tmp_path, mvsec_root, capsys):
+    rc, _ = _eval(tmp_path, mvsec_root, "--split", "val", "--baseline", "zero-flow")
+    assert rc == 1 and "dt1, dt4, split1, split3" in capsys.readouterr().err
+    rc, _ = _eval(tmp_path, mvsec_root, "--split", "dt1", "--baseline", "constant-disparity")
+    assert rc == 1 and "needs a disparity split" in capsys.readouterr().err
+    rc, _ = _eval(tmp_path, mvsec_root, "--split", "dt1", "--baseline", "zero-flow", "--sequence", "outdoor_day1")
+    err = capsys.readouterr().err
+    assert rc == 1 and "outdoor_day1_data.hdf5" in err and len(err.strip().splitlines()) == 1
+    rc, _ = _eval(tmp_path, mvsec_root, "--split", "dt1", "--baseline", "zero-flow", "--sequence", "indoor_flying1",
+                  "--frames", "0:500")
+    err = capsys.readouterr().err
+    assert rc == 1 and "indoor_flying1_data.hdf5" in err and len(err.strip().splitlines()) == 1
+
+
+def test_train_loop_on_mvsec_with_validation(tmp_path, mvsec_root):
+    """The training loop on MVSEC samples (dt1: outdoor_day2 trains, indoor_flying1 validates), on the fast
+    stand-in network."""
+    from flax import nnx
+
+    from _train_standin import StandIn, forward
+    from ematch_jax.train import get_recipe
+    from ematch_jax.train.trainer import train
+
+    init = lambda cfg, seed: nnx.split(StandIn(rngs=nnx.Rngs(seed)))  # noqa: E731
+    cfg = get_recipe("tiny", mode="flow", data=str(mvsec_root), mvsec_split="dt1", workdir=str(tmp_path / "w"),
+                     steps=2, batch_size=2, crop=(64, 96), val_every=2, val_max_samples=2, ckpt_every=2,
+                     log_every=1, progress=False, compile_cache="", ckpt_async=False, tensorboard=False)
+    s = train(cfg, apply_fn=forward, init_fn=init)
+    assert s["steps"] == 2 and np.isfinite(s["final"]["flow/loss"]) and s["val"]["flow/EPE"] >= 0
+
+
+def test_unified_train_loop_on_mvsec(tmp_path, mvsec_root):
+    """Unified, as the release's dt1 config: flow dt1 and disparity (22 ms windows), both on outdoor_day2."""
+    from flax import nnx
+
+    from _train_standin import StandIn, forward
+    from ematch_jax.train import get_recipe
+    from ematch_jax.train.trainer import train
+
+    init = lambda cfg, seed: nnx.split(StandIn(rngs=nnx.Rngs(seed)))  # noqa: E731
+    cfg = get_recipe("tiny", mode="unified", data=str(mvsec_root), mvsec_split="dt1", workdir=str(tmp_path / "u"),
+                     steps=2, batch_size=1, crop=(32, 64), val_every=0, ckpt_every=2, log_every=1, progress=False,
+                     compile_cache="", ckpt_async=False, tensorboard=False)
+    s = train(cfg, apply_fn=forward, init_fn=init)
+    assert s["steps"] == 2 and np.isfinite(s["final"]["flow/loss"]) and np.isfinite(s["final"]["disparity/loss"])
+
+
+def test_unified_training_sets_follow_the_release(mvsec_root):
+    from ematch_jax.data import mvsec as M
+
+    d = M.unified_training_set(mvsec_root, "dt1", "disparity", crop=False)
+    assert d.sequences == ["outdoor_day2"] and d.window_s == 0.022 and len(d) > 0
+    item = d[0]
+    assert item["v0"].shape == (260, 346, 15) and not item["valid"][193:].any()  # outdoor rows
+    f = M.unified_training_set(mvsec_root, "dt4", "flow", crop=False)
+    assert f.dt == 4 and f.sequences == ["outdoor_day2"]
+
+
+@pytest.mark.slow
+def test_train_two_steps_on_mvsec(tmp_path, mvsec_root, capsys):
+    work = tmp_path / "w"
+    rc = main(["train", "--data", str(mvsec_root), "--task", "flow", "--split", "dt1", "--recipe", "tiny",
+               "--workdir", str(work), "--steps", "2", "--batch-size", "1", "--no-progress",
+               *[a for kv in ("crop=64x64", "val_every=0", "ckpt_every=2", "log_every=1", "tensorboard=false",
+                              "compile_cache=", "ckpt_async=false", "model.num_blocks=1",
+                              "model.multi_scale=false", "model.groups=1") for a in ("--set", kv)]])
+    assert rc == 0, capsys.readouterr().err
+    run_cfg = json.loads((work / "config.json").read_text())
+    assert run_cfg["train"]["mvsec_split"] == "dt1" and (work / "export" / "last").is_dir()
+    # a flow split cannot train disparity
+    rc = main(["train", "--data", str(mvsec_root), "--task", "disparity", "--split", "dt1", "--recipe", "tiny",
+               "--workdir", str(tmp_path / "u"), "--steps", "2", "--no-progress"])
+    assert rc == 1 and "no disparity training samples" in capsys.readouterr().err
+
+
+def test_mvsec_recipe_follows_the_release(tmp_path, mvsec_root, capsys):
+    for task, split, crop, batch, steps in (("flow", "dt4", [256, 256], 8, 300000),
+                                            ("disparity", "split3", [256, 320], 4, 200000),
+                                            ("unified", "dt1", [256, 256], 6, 200000),
+                                            ("unified", "split1", [256, 320], 6, 200000)):
+        assert main(["train", "--data", str(mvsec_root), "--task", task, "--recipe", "mvsec", "--split", split,
+                     "--workdir", str(tmp_path / task), "--print-config"]) == 0
+        t = json.loads(capsys.readouterr().out)["train"]
+        assert (t["crop"], t["batch_size"], t["steps"], t["lr"]) == (crop, batch, steps, 1e-4)
+    from ematch_jax.train import get_recipe
+
+    for mode in ("flow", "disparity", "unified"):  # the release's OneCycle runs over num_steps + 10000 in all three
+        cfg = get_recipe("mvsec", mode=mode, mvsec_split="dt1" if mode != "disparity" else "split1")
+        assert cfg.schedule_total == cfg.steps + 10_000
+
+
+def test_show_voxels_and_cache_voxels(tmp_path, mvsec_root, capsys):
+    out = tmp_path / "v.png"
+    assert main(["show-voxels", "--data", str(mvsec_root), "--split", "split1", "--frames", "3:5", "--index", "1",
+                 "--out", str(out)]) == 0
+    assert out.is_file() and "(256, 320, 15)" in capsys.readouterr().out
+    assert main(["show-voxels", "--data", str(mvsec_root), "--out", str(out)]) == 1
+    assert "dt1, dt4, split1, split3" in capsys.readouterr().err
+    assert main(["cache-voxels", "--data", str(mvsec_root), "--task", "flow", "--split", "train",
+                 "--out", str(tmp_path / "c")]) == 1
+    assert "MVSEC folder" in capsys.readouterr().err
+
