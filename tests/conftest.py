@@ -1,12 +1,107 @@
-"""Shared test helpers: where the official fixtures live, and float64 on demand."""
+"""Shared test helpers (where the official fixtures live, float64 on demand) and the suite's machinery: one
+XLA compilation cache for the whole session, its subprocesses included, and the tiers (``quick``, ``slow``)
+with a check that every test over :data:`SLOW_S` seconds is marked ``slow``."""
 from __future__ import annotations
 
 import os
+import shutil
+import sys
+import tempfile
 from pathlib import Path
 
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
+
+#: a test whose setup, call and teardown together take longer than this must be marked ``slow``
+SLOW_S = 20.0
+#: XLA's CPU compiler with LLVM's optimisation off: compiling is most of the suite's time and these flags halve
+#: it, while the programs (HLO, fusion, the native kernels) are the same, so results differ by float rounding
+#: at most. ``EMATCH_TEST_XLA_DEFAULTS=1`` runs the suite with XLA's defaults instead.
+FAST_COMPILE_FLAGS = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
+
+
+def _fast_compile() -> bool:
+    return os.environ.get("EMATCH_TEST_XLA_DEFAULTS", "") in ("", "0")
+
+
+def suite_xla_flags(extra: str = "") -> str:
+    """``XLA_FLAGS`` for a subprocess a test starts: the suite's compile flags and ``extra`` (e.g. a device
+    count), nothing inherited from the caller's own ``XLA_FLAGS``."""
+    return " ".join(f for f in (FAST_COMPILE_FLAGS if _fast_compile() else "", extra) if f)
+
+
+# ------------------------------------------------------------------------------------------------------------
+# one compilation cache for the session
+# ------------------------------------------------------------------------------------------------------------
+def pytest_configure(config):
+    """The suite's compile flags (:data:`FAST_COMPILE_FLAGS`), and JAX's persistent compilation cache in one
+    folder for the whole session, both through the environment,
+    so in-process tests, xdist workers and the subprocesses tests start (which inherit it) compile each
+    program once. A ``JAX_COMPILATION_CACHE_DIR`` already set is used as it is (e.g. kept across runs: JAX keys
+    its entries by program, flags and versions, so a stale entry is never loaded)."""
+    if hasattr(config, "workerinput"):  # an xdist worker: the controller has set the environment
+        return
+    flags = os.environ.get("XLA_FLAGS", "")
+    if _fast_compile() and FAST_COMPILE_FLAGS not in flags:
+        os.environ["XLA_FLAGS"] = f"{flags} {FAST_COMPILE_FLAGS}".strip()
+    if not os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+        path = tempfile.mkdtemp(prefix="ematch-tests-xla-")
+        config._ematch_compile_cache = path
+        os.environ["JAX_COMPILATION_CACHE_DIR"] = path
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
+    if "jax" in sys.modules:  # imported by a plugin before this hook: its options were read already
+        import jax
+
+        jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
+        jax.config.update("jax_persistent_cache_min_compile_time_secs",
+                          float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"]))
+        jax.config.update("jax_persistent_cache_min_entry_size_bytes",
+                          int(os.environ["JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"]))
+
+
+def pytest_unconfigure(config):
+    path = getattr(config, "_ematch_compile_cache", None)
+    if path:
+        shutil.rmtree(path, ignore_errors=True)
+
+
+# ------------------------------------------------------------------------------------------------------------
+# tiers: every test over SLOW_S seconds is marked slow, checked on the run's own durations
+# ------------------------------------------------------------------------------------------------------------
+_SECONDS: dict[str, list] = {}  # nodeid -> [setup + call + teardown seconds, marked slow]
+
+
+def pytest_runtest_logreport(report):
+    entry = _SECONDS.setdefault(report.nodeid, [0.0, "slow" in report.keywords])
+    entry[0] += report.duration
+
+
+def unmarked_slow_tests(seconds: dict | None = None, limit: float = SLOW_S) -> list[tuple[str, float]]:
+    """``(nodeid, seconds)`` of the tests that took longer than ``limit`` without the ``slow`` marker."""
+    seconds = _SECONDS if seconds is None else seconds
+    return sorted(((k, s) for k, (s, slow) in seconds.items() if s > limit and not slow), key=lambda r: -r[1])
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_sessionfinish(session, exitstatus):
+    """Fail the run when a test took over :data:`SLOW_S` seconds and is not marked ``slow`` (so ``-m quick`` and
+    ``-m 'not slow'`` keep selecting what they promise); the offenders are listed in the summary."""
+    if hasattr(session.config, "workerinput"):
+        return
+    offenders = unmarked_slow_tests()
+    session.config._ematch_unmarked_slow = offenders
+    if offenders and session.exitstatus == pytest.ExitCode.OK:
+        session.exitstatus = pytest.ExitCode.TESTS_FAILED
+
+
+def pytest_terminal_summary(terminalreporter, exitstatus, config):
+    offenders = getattr(config, "_ematch_unmarked_slow", [])
+    if offenders:
+        terminalreporter.section(f"tests over {SLOW_S:.0f} s not marked slow (mark them @pytest.mark.slow)", red=True)
+        for nodeid, sec in offenders:
+            terminalreporter.write_line(f"{sec:7.1f} s  {nodeid}")
 
 
 def fixtures_root() -> Path:

@@ -15,6 +15,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from conftest import suite_xla_flags
+
 REPO = Path(__file__).resolve().parents[1]
 FORK = "ematch_fork_under_test"
 
@@ -98,7 +100,7 @@ def _run(code: str, *args, path: list[Path]) -> subprocess.CompletedProcess:
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join(str(p) for p in [REPO, *path])
     env["JAX_PLATFORMS"] = "cpu"
-    env.pop("XLA_FLAGS", None)
+    env["XLA_FLAGS"] = suite_xla_flags()
     return subprocess.run([sys.executable, "-c", textwrap.dedent(code), *map(str, args)], env=env,
                           capture_output=True, text=True, timeout=300, cwd=str(REPO))
 

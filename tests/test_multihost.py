@@ -18,6 +18,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from conftest import suite_xla_flags
+
 pytestmark = pytest.mark.slow
 
 REPO = Path(__file__).resolve().parents[1]
@@ -30,8 +32,6 @@ ARGS = ["--task", "unified", "--recipe", "tiny", "--steps", str(STEPS), "--batch
         "--set", "model.use_convgru=false"]
 ONE_SAVE = ["--set", f"ckpt_every={STEPS}"]  # uninterrupted runs: the final checkpoint only
 MID_SAVE = ["--set", "ckpt_every=2"]  # the run that is killed: a checkpoint at step 2
-#: compile quickly (the step compiles twice: for one process of 4 devices, and for the 2-process cluster)
-FAST_COMPILE = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
 
 
 def free_port() -> int:
@@ -44,7 +44,7 @@ def _env(cache: Path, devices: int, **extra) -> dict:
     env = dict(os.environ)
     env["JAX_COMPILATION_CACHE_DIR"] = str(cache)  # a restarted process 0 loads the step (JAX caches process 0's)
     env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
-    env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices} {FAST_COMPILE}"
+    env["XLA_FLAGS"] = suite_xla_flags(f"--xla_force_host_platform_device_count={devices}")
     for k in ("JAX_COORDINATOR_ADDRESS", "JAX_NUM_PROCESSES", "JAX_PROCESS_ID", "EMATCH_MULTIHOST"):
         env.pop(k, None)
     env.update(extra)

@@ -14,6 +14,8 @@ import numpy as np
 import optax
 import pytest
 
+from conftest import suite_xla_flags
+
 REPO = Path(__file__).resolve().parents[1]
 
 ARGS = ["--task", "flow", "--recipe", "tiny", "--steps", "6", "--batch-size", "2", "--no-progress",
@@ -25,7 +27,7 @@ def _env(cache: Path) -> dict:
     env = dict(os.environ)
     env["JAX_COMPILATION_CACHE_DIR"] = str(cache)  # the three runs compile the step once
     env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
-    env.pop("XLA_FLAGS", None)
+    env["XLA_FLAGS"] = suite_xla_flags()
     return env
 
 

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from conftest import need_native_kernels
+from conftest import need_native_kernels, suite_xla_flags
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -116,7 +116,7 @@ SCRIPT = textwrap.dedent(
 def test_kernels_on_eight_devices_equal_one_device():
     need_native_kernels()
     env = dict(os.environ)
-    env["XLA_FLAGS"] = "--xla_force_host_platform_device_count=8"
+    env["XLA_FLAGS"] = suite_xla_flags("--xla_force_host_platform_device_count=8")
     env["JAX_PLATFORMS"] = "cpu"
     env.pop("JAX_ENABLE_X64", None)
     env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")

@@ -19,6 +19,8 @@ import numpy as np
 import optax
 import pytest
 
+from conftest import suite_xla_flags
+
 from ematch_jax.errors import CheckpointError
 
 REPO = Path(__file__).resolve().parents[1]
@@ -27,7 +29,7 @@ REPO = Path(__file__).resolve().parents[1]
 def _env() -> dict:
     env = dict(os.environ)
     env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
-    env.pop("XLA_FLAGS", None)
+    env["XLA_FLAGS"] = suite_xla_flags()
     return env
 
 
