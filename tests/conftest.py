@@ -70,12 +70,41 @@ def pytest_unconfigure(config):
 # ------------------------------------------------------------------------------------------------------------
 # tiers: every test over SLOW_S seconds is marked slow, checked on the run's own durations
 # ------------------------------------------------------------------------------------------------------------
+#: test modules whose module-scoped fixtures are expensive (a training run): their tests stay on one xdist worker
+ONE_WORKER_MODULES = ("tests/test_multihost.py",)
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_collection_modifyitems(session, config, items):
+    """The ``slow`` tests first (in their collection order, then the rest), so that with ``-n 2`` the long ones
+    run side by side from the start instead of one alone at the end; the tests of :data:`ONE_WORKER_MODULES`
+    in one xdist group."""
+    items.sort(key=lambda item: item.get_closest_marker("slow") is None)  # stable: collection order within each
+    for item in items:
+        module = item.nodeid.split("::")[0]
+        if module in ONE_WORKER_MODULES:
+            item.add_marker(pytest.mark.xdist_group(module))
+
+
 _SECONDS: dict[str, list] = {}  # nodeid -> [setup + call + teardown seconds, marked slow]
+_QUICK_MODULES: dict[str, bool] = {}  # test module -> has a quick test
 
 
 def pytest_runtest_logreport(report):
+    """Every test's phases, as the controller sees them (with xdist too)."""
     entry = _SECONDS.setdefault(report.nodeid, [0.0, "slow" in report.keywords])
     entry[0] += report.duration
+    module = report.nodeid.split("::")[0]
+    _QUICK_MODULES[module] = _QUICK_MODULES.get(module, False) or "quick" in report.keywords
+
+
+def modules_without_quick_tests(config) -> list[str]:
+    """On a run of the whole suite (no paths, no ``-k`` or ``-m``), the test modules none of whose tests is marked
+    ``quick``: the quick tier must touch every module."""
+    if (config.args_source != pytest.Config.ArgsSource.TESTPATHS or config.option.keyword
+            or config.option.markexpr):
+        return []
+    return sorted(m for m, quick in _QUICK_MODULES.items() if not quick)
 
 
 def unmarked_slow_tests(seconds: dict | None = None, limit: float = SLOW_S) -> list[tuple[str, float]]:
@@ -87,12 +116,15 @@ def unmarked_slow_tests(seconds: dict | None = None, limit: float = SLOW_S) -> l
 @pytest.hookimpl(tryfirst=True)
 def pytest_sessionfinish(session, exitstatus):
     """Fail the run when a test took over :data:`SLOW_S` seconds and is not marked ``slow`` (so ``-m quick`` and
-    ``-m 'not slow'`` keep selecting what they promise); the offenders are listed in the summary."""
+    ``-m 'not slow'`` keep selecting what they promise), or when a module has no quick test; both are listed in
+    the summary."""
     if hasattr(session.config, "workerinput"):
         return
     offenders = unmarked_slow_tests()
     session.config._ematch_unmarked_slow = offenders
-    if offenders and session.exitstatus == pytest.ExitCode.OK:
+    lacking = modules_without_quick_tests(session.config)
+    session.config._ematch_modules_without_quick = lacking
+    if (offenders or lacking) and session.exitstatus == pytest.ExitCode.OK:
         session.exitstatus = pytest.ExitCode.TESTS_FAILED
 
 
@@ -102,6 +134,11 @@ def pytest_terminal_summary(terminalreporter, exitstatus, config):
         terminalreporter.section(f"tests over {SLOW_S:.0f} s not marked slow (mark them @pytest.mark.slow)", red=True)
         for nodeid, sec in offenders:
             terminalreporter.write_line(f"{sec:7.1f} s  {nodeid}")
+    lacking = getattr(config, "_ematch_modules_without_quick", [])
+    if lacking:
+        terminalreporter.section("test modules without a quick test (mark a cheap one @pytest.mark.quick)", red=True)
+        for module in lacking:
+            terminalreporter.write_line(module)
 
 
 def fixtures_root() -> Path:

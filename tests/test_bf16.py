@@ -86,3 +86,13 @@ def test_bfloat16_within_bound_of_float32(official, parity_npz, task, a, b, key)
     for stat in ("mean", "max"):
         assert diff[stat] <= BOUNDS[task][stat], (
             f"{task}: bfloat16 differs from float32 by {stat} {diff[stat]:.4f} px (bound {BOUNDS[task][stat]})")
+
+
+@pytest.mark.quick
+def test_differences_are_end_point_errors_for_flow_and_absolute_for_disparity():
+    """The bound's measure: per-pixel end-point error of ``(..., 2)`` flows, absolute difference of disparities."""
+    a = np.zeros((1, 2, 2, 2), np.float32)
+    b = a.copy()
+    b[0, 0, 0] = (3.0, 4.0)  # one pixel 5 px away
+    assert differences("flow", a, b) == {"mean": 1.25, "max": 5.0}
+    assert differences("disparity", a[..., 0], b[..., 0]) == {"mean": 0.75, "max": 3.0}

@@ -12,11 +12,13 @@ NAME = "builtin:synthetic-tiny"
 SAMPLES = 3  # per task: the first held-out sequence's first samples
 
 
+@pytest.mark.quick
 def test_unknown_builtin_name_is_a_one_line_error():
     with pytest.raises(CheckpointError, match=r"builtin:nope: no such built-in model \(built in: .*synthetic-tiny"):
         read_config("builtin:nope")
 
 
+@pytest.mark.quick
 def test_shipped_model_records_how_it_was_made_and_what_it_scores():
     assert "synthetic-tiny" in builtin_models()
     cfg, meta = read_config(NAME)

@@ -19,6 +19,7 @@ def root(tmp_path_factory):
     return r
 
 
+@pytest.mark.quick
 def test_cache_roundtrip_resume_and_readers(root, tmp_path, capsys):
     from ematch_jax.data.dsec import DSECDisparity, DSECFlow
 
@@ -62,6 +63,7 @@ def test_cache_roundtrip_resume_and_readers(root, tmp_path, capsys):
                                   DSECFlow(root, "val", bins=5)[0]["v0"])
 
 
+@pytest.mark.quick
 def test_float16_and_invalidation(root, tmp_path, capsys):
     from ematch_jax.data.dsec import DSECFlow
 
@@ -96,6 +98,7 @@ def test_float16_and_invalidation(root, tmp_path, capsys):
     assert "data directory not found" in capsys.readouterr().err
 
 
+@pytest.mark.quick
 def test_cache_of_other_data_is_refused(root, tmp_path, capsys):
     """A cache made from another dataset (or from this one before its events or ground truth changed) is refused
     by the readers, naming the sequence; the builder remakes only the sequences whose data changed."""
@@ -137,6 +140,7 @@ def test_cache_of_other_data_is_refused(root, tmp_path, capsys):
         DSECFlow(root, "train", bins=5, cache_dir=out)
 
 
+@pytest.mark.quick
 def test_unknown_sequence_is_an_error(root, tmp_path, capsys):
     out = tmp_path / "cache"
     assert main(["cache-voxels", "--data", str(root), "--task", "both", "--split", "all", "--out", str(out),

@@ -109,6 +109,7 @@ def test_float64_load(tmp_path, tiny):
     assert cfg64.dtype == "float64" and all(x.dtype == np.float64 for x in leaves)
 
 
+@pytest.mark.quick
 def test_refuses_to_clobber_other_folders_and_bad_params(tmp_path, tiny):
     from ematch_jax.io.model_dir import save_model
 

@@ -70,6 +70,7 @@ def test_kernel_equals_xla_weight_gradient(geometry, matmul_tn_1x1):
     np.testing.assert_array_equal(np.asarray(ours), np.asarray(again))
 
 
+@pytest.mark.quick
 @pytest.mark.parametrize("shape", [(1, 100, 7, 5), (2, 5000, 64, 32), (16, 300, 13, 40), (1, 3000, 130, 17),
                                    (1, 1, 1, 1), (3, 0, 4, 4)])
 def test_matmul_tn_against_float64(shape):
@@ -88,6 +89,7 @@ def test_matmul_tn_against_float64(shape):
     np.testing.assert_array_equal(np.asarray(one_thread), ours)
 
 
+@pytest.mark.quick
 def test_matmul_tn_refuses_bad_operands():
     isa = need_native_kernels()
     with pytest.raises(ValueError, match="weight_grad.py.*matmul_tn.*\\(E, K, M\\)"):
@@ -98,6 +100,7 @@ def test_matmul_tn_refuses_bad_operands():
         cw.matmul_tn(jnp.zeros((8, 4), jnp.float32), jnp.zeros((8, 4), jnp.float32), isa=isa)
 
 
+@pytest.mark.quick
 def test_kernel_refuses_inconsistent_shapes():
     isa = need_native_kernels()
     x = jnp.zeros((1, 8, 8, 4), jnp.float32)
@@ -198,6 +201,7 @@ def test_cpu_ops_route_1x1_convolutions_and_dense_layers_to_the_kernel():
                 lambda x, w: jax.grad(lambda w_: jnp.sum(dot_general(x, w_, dims) ** 2))(w), x64, w64)
 
 
+@pytest.mark.quick
 def test_native_weight_grad_off_falls_back_to_xla():
     """``CpuOptions(native_weight_grad=False)`` (the former ``EMATCH_JAX_NATIVE=0``, now an option of the value
     the model is built with): no kernel, and the gradients still come (from XLA); ``Ops().conv`` is lax's."""
@@ -211,6 +215,7 @@ def test_native_weight_grad_off_falls_back_to_xla():
         assert float(jax.grad(f)(w)[1, 1, 0, 0]) == 36.0  # every output pixel sees x's centre tap
 
 
+@pytest.mark.quick
 def test_build_failure_is_reported_not_raised(tmp_path, monkeypatch):
     """A compiler that fails leaves the kernels unavailable with the reason (``cpu_ops`` raises it, ``--ops auto``
     warns and runs XLA), not an error at import, and nothing half-written in the cache."""

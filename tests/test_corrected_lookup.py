@@ -121,6 +121,7 @@ def _vector(task, d):
     return np.array([-d[0], 0.0]) if task == "disparity" else d
 
 
+@pytest.mark.quick
 @pytest.mark.parametrize("task", ["disparity", "flow"])
 def test_corrected_lookup_is_at_the_true_match_residual_only_at_scale_1(task):
     case = CASES[task]

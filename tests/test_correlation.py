@@ -48,6 +48,7 @@ def test_lookup_equals_volume_lookup(method, unroll):
         np.testing.assert_array_equal(out[0, 0, 3], 0.0)
 
 
+@pytest.mark.quick
 def test_lookup_radius4_default_and_float32():
     f0, f1, coords = inputs(b=1, h=3, w=4, c=5, seed=1)
     with jax.enable_x64(True):
@@ -61,6 +62,7 @@ def test_lookup_radius4_default_and_float32():
     np.testing.assert_allclose(out32, out, atol=1e-4)
 
 
+@pytest.mark.quick
 def test_channel_order_and_linearity():
     """Channel i*(2r+1)+j samples at (x + i - r, y + j - r): x offset outer, y inner (RAFT's order),
     and the lookup is f0 . bilinear_sample(f1, coords + offset) / sqrt(C)."""
@@ -83,6 +85,7 @@ def test_channel_order_and_linearity():
                 np.testing.assert_allclose(out[..., i * k + j], (f0 * s).sum(-1) / 2.0, atol=1e-12)
 
 
+@pytest.mark.quick
 def test_lookup_errors():
     f = jnp.zeros((1, 2, 3, 4))
     with pytest.raises(ValueError, match="coords"):
@@ -134,6 +137,7 @@ def test_native_lookup_equals_volume_lookup_float32(shape, radius):
     assert NATIVE_TARGET not in text(corr, wide, wide, jnp.zeros((1, 2, 3, 2), jnp.float32))
 
 
+@pytest.mark.quick
 def test_native_lookup_gradients_equal_taps():
     """The kernel's backward pass (df0 by windows, df1 by scatter into per-part copies) against XLA's
     gradients of the taps loop, for f0, f1 and the coordinates; deterministic."""

@@ -20,12 +20,14 @@ def synth_root(tmp_path_factory):
     return root
 
 
+@pytest.mark.quick
 def test_train_crop_is_full_width_on_the_stride():
     assert demo.train_crop(192, 256) == "96x256"
     assert demo.train_crop(480, 640) == "96x640"
     assert demo.train_crop(64, 100) == "64x96"
 
 
+@pytest.mark.quick
 def test_best_constant_is_the_median_of_the_evaluated_pixels(synth_root):
     from ematch_jax.data.dsec import DSECDisparity
 
@@ -45,6 +47,7 @@ def test_best_constant_is_the_median_of_the_evaluated_pixels(synth_root):
     assert all(mae(c) <= mae(c + d) + 1e-9 for d in (-0.5, -1 / 256, 1 / 256, 0.5))
 
 
+@pytest.mark.quick
 def test_run_passes_the_settings_and_the_held_out_constant(synth_root, tmp_path, monkeypatch, capsys):
     calls = []
 
@@ -82,7 +85,7 @@ def test_run_passes_the_settings_and_the_held_out_constant(synth_root, tmp_path,
     assert [c[0] for c in calls] == ["cache-voxels", "train", "eval", "eval", "eval", "eval"]  # synth kept
     train = calls[1]
     sets = [train[i + 1] for i, a in enumerate(train) if a == "--set"]
-    assert sets == ["crop=64x64", "batch_size=2", "lr=8e-4", "lr=1e-3"]  # the user's --set comes last and wins
+    assert sets == ["crop=64x64", "batch_size=2", "lr=8e-4", "val_every=0", "lr=1e-3"]  # the user's --set comes last and wins
     assert train[train.index("--steps") + 1] == "7"
     assert train[train.index("--ops") + 1] == "xla"  # the demo's --ops reaches the trainer
     const_eval = [c for c in calls if "constant-disparity" in c][0]

@@ -12,6 +12,7 @@ from ematch_jax.kernels.conv import dense_native
 DENSE_TARGET = "ematch_jax_dense_f32"
 
 
+@pytest.mark.quick
 @pytest.mark.parametrize("n,ci,co", [
     (1, 1, 1),
     (7, 5, 3),          # less than a tile everywhere
@@ -34,6 +35,7 @@ def test_dense_equals_float64_product(n, ci, co, transpose):
     np.testing.assert_array_equal(out, run(x, wt))  # one fixed order of operations
 
 
+@pytest.mark.quick
 def test_dense_empty_and_bad_shapes():
     isa = need_native_kernels()
     np.testing.assert_array_equal(dense_native(jnp.ones((4, 0), jnp.float32), jnp.ones((0, 3), jnp.float32), isa=isa),

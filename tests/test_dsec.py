@@ -122,6 +122,7 @@ def tiny(tmp_path_factory):
 
 
 # ----------------------------------------------------------------------------- events.h5
+@pytest.mark.quick
 def test_read_events_exact_windows(tiny):
     from ematch_jax.data.dsec import EventSlicer, read_events, read_rectify_map
 
@@ -155,6 +156,7 @@ def test_read_events_exact_windows(tiny):
     np.testing.assert_array_equal(tail["t"], brute_force(ev, T_OFFSET + 640_000, T_OFFSET + 10**7, rmap)["t"])
 
 
+@pytest.mark.quick
 def test_events_errors(tmp_path, tiny):
     from ematch_jax.data.dsec import EventSlicer, read_events, read_rectify_map
 
@@ -190,6 +192,7 @@ def test_events_errors(tmp_path, tiny):
 
 
 # ----------------------------------------------------------------------------- timestamp files
+@pytest.mark.quick
 def test_timestamp_files(tmp_path):
     from ematch_jax.data.dsec import read_disparity_timestamps, read_flow_timestamps, read_test_csv
 
@@ -220,6 +223,7 @@ def test_timestamp_files(tmp_path):
 
 
 # ----------------------------------------------------------------------------- samples
+@pytest.mark.quick
 def test_flow_samples(tiny):
     from ematch_jax.data.dsec import DSECFlow, read_rectify_map
     from ematch_jax.data.voxel import voxel_grid_numpy
@@ -252,6 +256,7 @@ def test_flow_samples(tiny):
     assert DSECFlow(root, "train", bins=5, dt_us=50_000)[0]["v0"].shape == (H, W, 5)
 
 
+@pytest.mark.quick
 def test_disparity_and_test_samples(tiny):
     from ematch_jax.data.dsec import DSECDisparity, DSECFlow, read_rectify_map
     from ematch_jax.data.voxel import voxel_grid_numpy
@@ -279,6 +284,7 @@ def test_disparity_and_test_samples(tiny):
     assert len(td) == 4 and int(td[3]["file_index"]) == 60 and "disparity" not in td[3]
 
 
+@pytest.mark.quick
 def test_splits_and_sequence_names(tmp_path, tiny):
     from ematch_jax.data.dsec import DEFAULT_VAL, DSECFlow, list_sequences
 
@@ -308,6 +314,7 @@ def test_splits_and_sequence_names(tmp_path, tiny):
         list_sequences(tmp_path / "nothing", "flow", "train")
 
 
+@pytest.mark.quick
 def test_dataset_errors(tmp_path):
     from ematch_jax.data.dsec import DSECDisparity, DSECFlow
 
@@ -331,6 +338,7 @@ def test_dataset_errors(tmp_path):
         DSECDisparity(root, "train")[0]
 
 
+@pytest.mark.quick
 def test_sequence_without_events_is_named(tmp_path):
     """Labels (or test timestamps) of a sequence whose events folder is missing: an error naming the sequence,
     for both tasks and the test split, not a sequence dropped without a word."""
@@ -351,6 +359,7 @@ def test_sequence_without_events_is_named(tmp_path):
 
 
 
+@pytest.mark.quick
 def test_stale_index_and_unsorted_times(tmp_path):
     """A monotonic but stale ``ms_to_idx`` and unsorted ``events/t`` are errors naming the file, not wrong windows."""
     import h5py
@@ -381,6 +390,7 @@ def test_stale_index_and_unsorted_times(tmp_path):
         read_events(shuffled, t0, t1)
 
 
+@pytest.mark.quick
 def test_without_hdf5plugin(tmp_path):
     """Without hdf5plugin an uncompressed events.h5 reads, and a Blosc-compressed one names its missing filter."""
     import subprocess
@@ -417,6 +427,7 @@ def test_without_hdf5plugin(tmp_path):
         in out.stdout, out.stdout
 
 
+@pytest.mark.quick
 def test_ground_truth_of_the_wrong_size(tmp_path, tiny):
     """A ground-truth PNG whose size is not the sequence's frame: an error naming the PNG, when read and when
     cached (nothing is cached from it), not a traceback later in training."""

@@ -33,6 +33,7 @@ def _flow_items(n_per_seq=3, seqs=("a", "b"), h=8, w=12, seed=0):
     return items
 
 
+@pytest.mark.quick
 def test_evaluate_matches_metrics_and_batches_within_sequences():
     items = _flow_items()
     seen = []
@@ -60,6 +61,7 @@ def test_evaluate_matches_metrics_and_batches_within_sequences():
     assert res2["samples"] == 2 and got == [0, 1] and list(res2["sequences"]) == ["a"]
 
 
+@pytest.mark.quick
 def test_zero_flow_baseline_epe_is_gt_magnitude():
     items = _flow_items(seqs=("a",))
     res = evaluate(zero_flow_predictor(), items, "flow", progress=False)
@@ -67,6 +69,7 @@ def test_zero_flow_baseline_epe_is_gt_magnitude():
     assert res["overall"]["pooled"]["EPE"] == pytest.approx(float(mags.mean()))
 
 
+@pytest.mark.quick
 def test_constant_disparity_and_its_best_value():
     rng = np.random.default_rng(3)
     items = []
@@ -90,6 +93,7 @@ def test_constant_disparity_and_its_best_value():
         constant_disparity_predictor(-1.0)
 
 
+@pytest.mark.quick
 def test_evaluate_errors():
     items = _flow_items(seqs=("a",), n_per_seq=1)
     no_gt = [{k: v for k, v in items[0].items() if k != "flow"}]
@@ -106,6 +110,7 @@ def test_evaluate_errors():
     assert res["samples"] == 1
 
 
+@pytest.mark.quick
 def test_eval_cli_errors(tmp_path, capsys):
     assert main(["eval", "--data", str(tmp_path / "nope"), "--task", "flow", "--baseline", "zero-flow",
                  "--out", str(tmp_path / "m.json")]) == 1
@@ -164,6 +169,7 @@ def test_eval_cli_checkpoint_end_to_end(synth_root, tiny_model_dir, cached_predi
     assert len(list(pics.rglob("*.png"))) == len(seqs)
 
 
+@pytest.mark.quick
 def test_eval_cli_baseline_and_test_split(synth_root, tmp_path):
     from ematch_jax.data.dsec import DSECDisparity
 
@@ -184,6 +190,7 @@ def test_eval_cli_baseline_and_test_split(synth_root, tmp_path):
         assert rc == 1 and not (tmp_path / "t.json").exists()
 
 
+@pytest.mark.quick
 def test_show_voxels(synth_root, tmp_path, capsys):
     out = tmp_path / "v.png"
     assert main(["show-voxels", "--data", str(synth_root), "--task", "disparity", "--index", "1",
@@ -196,6 +203,7 @@ def test_show_voxels(synth_root, tmp_path, capsys):
     assert "out of range" in capsys.readouterr().err
 
 
+@pytest.mark.quick
 def test_eval_cli_test_split_without_ground_truth(synth_root, tmp_path, capsys):
     import shutil
 

@@ -21,6 +21,7 @@ def _sparse_voxels(rng, h, w, bins=15, density=0.1):
     return ((rng.random((h, w, bins)) < density) * rng.normal(0, 1, (h, w, bins))).astype(np.float32)
 
 
+@pytest.mark.quick
 def test_event_images():
     v = np.zeros((2, 3, 4), np.float32)
     v[0, 0, 1] = -2.0
@@ -34,6 +35,7 @@ def test_event_images():
     assert baselines.to_uint8(np.zeros((2, 2))).max() == 0
 
 
+@pytest.mark.quick
 def test_fill_invalid_rows():
     d = np.array([[0, 5, 0, 7, 0], [0, 0, 0, 0, 0], [1, 0, 0, 0, 0]], np.float32)
     valid = d > 0
@@ -41,6 +43,7 @@ def test_fill_invalid_rows():
     np.testing.assert_allclose(out, [[5, 5, 5, 7, 7], [5, 5, 5, 5, 5], [1, 1, 1, 1, 1]])
 
 
+@pytest.mark.quick
 def test_opencv_baselines_recover_known_shifts():
     from conftest import need_cv2
 
@@ -216,6 +219,7 @@ def test_ablations_end_to_end(tiny_data, tmp_path, monkeypatch, capsys):
         ablations.main(["--out", str(tmp_path / "x"), "--variants", "wo_everything"])
 
 
+@pytest.mark.quick
 def test_bench_steal_fraction():
     import _bench
 
@@ -230,6 +234,7 @@ def test_bench_steal_fraction():
         assert reading is None
 
 
+@pytest.mark.quick
 def test_bench_conv_grad_quick(capsys):
     """The weight-gradient micro-benchmark runs its smoke shapes and reports every path it timed."""
     import json
@@ -248,6 +253,7 @@ def test_bench_conv_grad_quick(capsys):
     assert "taps_ms" in out["shapes"][0] and "taps_ms" not in out["shapes"][1]  # stride 1, stride 2
 
 
+@pytest.mark.quick
 def test_bench_winograd_quick(capsys):
     """The Winograd micro-benchmark times every variant of its smoke shape and says what ``cpu_ops()`` chooses
     (or says why it cannot run)."""
@@ -267,6 +273,7 @@ def test_bench_winograd_quick(capsys):
     assert row["cpu_ops_choose"] == {"forward_and_input_grad": "direct", "kernel_grad": "direct"}  # 16x24: too few pixels
 
 
+@pytest.mark.quick
 def test_bench_dense_quick(capsys):
     """The dense micro-benchmark runs its smoke shapes and reports XLA's and the kernel's times."""
     import json
@@ -304,6 +311,7 @@ def test_bench_model_quick_probes_the_peak_around_every_run(capsys):
     assert e["time_over_flops_over_start_peak"] > 0
 
 
+@pytest.mark.quick
 def test_timed_between_probes_and_adjacent_ratio():
     """The benchmarks' peak probes: one before the first run and one after each; a run's ratio is its time
     against the mean of the probes either side, and the headline is the median of the runs' ratios."""

@@ -14,6 +14,7 @@ from conftest import need_package
 from ematch_jax.cli import main
 
 
+@pytest.mark.slow
 def test_export_runs_without_the_model_code(tiny_model_dir, cached_predictors, tmp_path, capsys):
     from ematch_jax import load_exported
     from ematch_jax.errors import DataError
@@ -62,6 +63,7 @@ def need_onnx():
         need_package(module, module)
 
 
+@pytest.mark.quick
 def test_onnx_format_without_the_converter_says_how_to_install(tiny_model_dir, tmp_path, capsys, monkeypatch):
     from ematch_jax.io import onnx_export
 

@@ -122,6 +122,7 @@ def fork(tmp_path, monkeypatch):
     sys.modules.pop(FORK, None)
 
 
+@pytest.mark.slow
 def test_fork_trains_saves_and_reloads_in_a_fresh_process(tmp_path, fork):
     from flax import nnx
 
@@ -186,6 +187,7 @@ def test_fork_trains_saves_and_reloads_in_a_fresh_process(tmp_path, fork):
             f"(ModuleNotFoundError: No module named '{FORK}')") in lines[0]
 
 
+@pytest.mark.quick
 def test_registries_heads_and_old_configs(monkeypatch):
     """register_matcher / register_loss rules, old configs without matcher_modules, the heads by method."""
     import jax.numpy as jnp

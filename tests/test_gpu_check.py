@@ -17,6 +17,7 @@ sys.path.insert(0, str(EXP))
 import gpu_check  # noqa: E402
 
 
+@pytest.mark.quick
 def test_json_from_stdout_takes_the_last_object():
     text = 'noise {not json\n{"a": 1}\nmore\n{\n "b": [1, 2]\n}\ntrailing text\n'
     assert gpu_check.json_from_stdout(text) == {"b": [1, 2]}
@@ -40,6 +41,7 @@ def test_runner_reports_failures_timeouts_and_the_budget(tmp_path):
     assert all(Path(s["log"]).exists() for s in runner.stages[:4])
 
 
+@pytest.mark.quick
 def test_plans_use_xla_ops_and_the_issue_sizes():
     full = gpu_check.plan(smoke=False)
     assert full["preset"] == "paper" and full["infer"] == (480, 640) and full["train"] == (288, 384)

@@ -87,6 +87,7 @@ def _without_detach(fn, *args):
     return opened, len(depths)
 
 
+@pytest.mark.slow
 def test_whole_model_check_grads_forward_and_reverse():
     """``check_grads`` in both modes on the tiny model, float64, ``Ops()``: both tasks (their heads and the shared
     trunk), every scale, train mode (every prediction), parameters and both inputs at once, against central
@@ -110,6 +111,7 @@ def test_whole_model_check_grads_forward_and_reverse():
         check_grads(jax.jit(opened), args, order=1, modes=("fwd", "rev"), eps=1e-7, atol=1e-5, rtol=1e-5)
 
 
+@pytest.mark.slow
 def test_forward_mode_float32_default_ops():
     """``jax.jvp`` of the float32 tiny model on a CPU with the default ``Ops()`` (custom VJPs only come with
     ``cpu_ops``): the tangent equals the float64 model's to float32 rounding."""
@@ -165,6 +167,7 @@ def _two_convs(conv_layer, ops, k1, k2):
     return a, b
 
 
+@pytest.mark.slow
 def test_every_cpu_ops_vjp_equals_xla_autodiff():
     """Each operation of ``cpu_ops()`` (its kernels in both passes) against ``Ops()`` (XLA in both passes,
     float64): values and the gradients of every operand, float32 tolerance."""
@@ -189,6 +192,7 @@ def test_every_cpu_ops_vjp_equals_xla_autodiff():
                 assert err <= 2e-5 * scale, (name, err, scale)
 
 
+@pytest.mark.quick
 def test_cpu_ops_kernels_are_in_the_program():
     """The comparison above is not vacuous: ``cpu_ops`` puts native calls into both passes of the operations."""
     need_native_kernels()
@@ -206,6 +210,7 @@ def test_cpu_ops_kernels_are_in_the_program():
             assert "ematch_jax" in fwd, name
 
 
+@pytest.mark.slow
 def test_whole_model_cpu_ops_gradient_equals_float64_xla():
     """The flow loss's gradient through the float32 tiny model built with ``cpu_ops`` (every kernel it has: the
     disparity head's are the same operations, checked one by one above) against the same model's float64
@@ -297,6 +302,7 @@ def test_same_seed_same_weights_eager_and_jit(ops_name):
     assert any(not np.array_equal(a, b) for (_, a), b in zip(leaves, other))
 
 
+@pytest.mark.quick
 def test_ops_fields_all_have_a_gradient_case():
     """Every replaceable operation in ``Ops`` is exercised above (a new field needs its case here)."""
     fields = {f.name for f in dataclasses.fields(Ops)} - {"name", "sin_cos"}

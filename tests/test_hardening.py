@@ -63,6 +63,7 @@ def _output_cases(tmp: Path):
     }
 
 
+@pytest.mark.quick
 @pytest.mark.parametrize("case", list(_output_cases(Path("/nonexistent"))))
 def test_existing_path_of_the_wrong_kind_as_output_is_refused_before_the_work(case, tmp_path, capsys):
     (tmp_path / "a_folder").mkdir()
@@ -76,6 +77,7 @@ def test_existing_path_of_the_wrong_kind_as_output_is_refused_before_the_work(ca
     assert not [p for p in tmp_path.rglob("*") if "tmp" in p.name], "a temporary file was left behind"
 
 
+@pytest.mark.quick
 def test_check_submission_json_is_written_atomically(tmp_path, monkeypatch):
     """The report goes through write_json_atomic: no ``X.tmp`` beside it, even when the rename fails."""
     import ematch_jax.cli.check_submission as cs
@@ -94,6 +96,7 @@ def test_check_submission_json_is_written_atomically(tmp_path, monkeypatch):
 
 
 # ------------------------------------------- (b) predict --recording: staged, swapped in whole, or refused
+@pytest.mark.slow
 def test_recording_rerun_replaces_the_whole_output_and_a_failed_run_leaves_it(tiny_model_dir, cached_predictors,
                                                                               tmp_path, capsys, monkeypatch):
     import ematch_jax.eval.warp_score as ws
@@ -157,6 +160,7 @@ def small_fs(tmp_path):
         subprocess.run(["umount", "-l", str(where)], capture_output=True)
 
 
+@pytest.mark.quick
 def test_disk_full_during_predict_recording_is_one_line_and_leaves_nothing(tiny_model_dir, cached_predictors,
                                                                            tmp_path, small_fs, capsys, monkeypatch):
     """flow.h5's space is reserved before the work (HDF5 meeting a full disk ends the process with a segmentation
@@ -203,6 +207,7 @@ def _write(kind: str, folder: Path, ev: dict, t_offset: int = 1_000_000) -> Path
     return path
 
 
+@pytest.mark.quick
 @pytest.mark.parametrize("kind", ["csv", "npz", "dsec-h5"])
 def test_an_event_outside_the_sensor_is_an_error_in_every_format(kind, tmp_path):
     from ematch_jax.data.recordings import open_recording
@@ -215,6 +220,7 @@ def test_an_event_outside_the_sensor_is_an_error_in_every_format(kind, tmp_path)
                 pass
 
 
+@pytest.mark.quick
 @pytest.mark.parametrize("kind", ["csv", "npz"])
 def test_a_sensor_size_inferred_from_an_outlier_is_refused(kind, tmp_path):
     from ematch_jax.data.recordings import open_recording
@@ -226,6 +232,7 @@ def test_a_sensor_size_inferred_from_an_outlier_is_refused(kind, tmp_path):
             rec.sensor_size
 
 
+@pytest.mark.quick
 def test_a_reversed_events_h5_is_unsorted_not_empty(tmp_path):
     from ematch_jax.data.recordings import open_recording
 
@@ -238,6 +245,7 @@ def test_a_reversed_events_h5_is_unsorted_not_empty(tmp_path):
         open_recording(path, sensor_size=(SW, SH))
 
 
+@pytest.mark.quick
 @pytest.mark.parametrize("case", ["folder named x.csv", "CSV named .raw", "CSV named .dat"])
 def test_misleading_recording_messages(case, tmp_path):
     from ematch_jax.data.recordings import open_recording
@@ -253,6 +261,7 @@ def test_misleading_recording_messages(case, tmp_path):
         open_recording(path)
 
 
+@pytest.mark.quick
 def test_an_outlier_time_plans_too_many_windows_and_stops_at_once(tmp_path, capsys):
     """One event at t = 10^12 us would plan 10 million windows: refused before the model is even read."""
     ev = _events()
@@ -264,6 +273,7 @@ def test_an_outlier_time_plans_too_many_windows_and_stops_at_once(tmp_path, caps
     assert not (tmp_path / "out").exists() and not list(tmp_path.glob(".out*"))
 
 
+@pytest.mark.quick
 def test_a_window_lag_beyond_memory_stops_at_once(tiny_model_dir, tmp_path, capsys):
     rec = _write("npz", tmp_path, _events(n=30000))
     argv = predict_recording_argv(tiny_model_dir, rec, tmp_path / "out", "--dt", "100ms", "--every", "10us",
@@ -273,6 +283,7 @@ def test_a_window_lag_beyond_memory_stops_at_once(tiny_model_dir, tmp_path, caps
 
 
 # ---------------------------------- (d) DSEC events.h5 in predict --recording: its folder's size, its clock
+@pytest.mark.quick
 def test_predict_recording_on_a_dsec_events_h5(tiny_model_dir, cached_predictors, tmp_path, capsys):
     """The size and rectification come from the rectify_map.h5 beside events.h5, --t0/--t1 are on the file's
     clock (as documented), and so are the outputs' times; without the map and --sensor-size it is refused."""
@@ -343,6 +354,7 @@ def _load(fmt, path):
     return (load_exported if fmt == "jaxexport" else load_onnx)(path)
 
 
+@pytest.mark.quick
 @pytest.mark.parametrize("fmt", ["jaxexport", "onnx"])
 def test_exported_loaders_refuse_non_finite_inputs(fmt, tmp_path):
     fn = _load(fmt, _artefact(fmt, tmp_path))
@@ -354,6 +366,7 @@ def test_exported_loaders_refuse_non_finite_inputs(fmt, tmp_path):
         fn(v, bad)
 
 
+@pytest.mark.quick
 @pytest.mark.parametrize("fmt", ["jaxexport", "onnx"])
 @pytest.mark.parametrize("contract,message", [
     ([], "the contract is a JSON list, expected an object with 'inputs'"),
@@ -370,6 +383,7 @@ def test_exported_loaders_refuse_a_malformed_contract(fmt, contract, message, tm
 
 
 # ------------------------------------------------------ (f) synth options and train settings, as settings
+@pytest.mark.quick
 @pytest.mark.parametrize("options,message", [
     (["--duration-s", "nan"], "--duration-s=nan: expected a number in [0.3, 4000]"),
     (["--render-hz", "0"], "--render-hz=0.0: expected a number in (0, 1000000]"),
@@ -384,6 +398,7 @@ def test_synth_options_are_checked_as_settings(options, message, tmp_path, capsy
     assert not (tmp_path / "d").exists()
 
 
+@pytest.mark.quick
 @pytest.mark.parametrize("argv,message", [
     (["eval", "--checkpoint", "x", "--data", ".", "--task", "disparity", "--out", "o.json", "--constant", "nan"],
      "--constant=nan: expected a number in [0, 10000]"),
@@ -411,6 +426,7 @@ def frames_100x130(tmp_path_factory):
     return root
 
 
+@pytest.mark.quick
 def test_train_crop_null_on_frames_off_the_stride_is_one_line(frames_100x130, tmp_path, capsys):
     work = tmp_path / "w"
     assert main(["train", "--data", str(frames_100x130), "--task", "flow", "--recipe", "tiny", "--workdir", str(work),
@@ -420,6 +436,7 @@ def test_train_crop_null_on_frames_off_the_stride_is_one_line(frames_100x130, tm
     assert not (work / "config.json").exists()  # a rerun with a crop is not refused as a changed setting
 
 
+@pytest.mark.quick
 @pytest.mark.parametrize("doc", ["[]", '"text"', '{"train": [], "model": {}}'])
 def test_train_workdir_config_of_another_json_shape_is_one_line(doc, frames_100x130, tmp_path, capsys):
     work = tmp_path / "w"
@@ -432,6 +449,7 @@ def test_train_workdir_config_of_another_json_shape_is_one_line(doc, frames_100x
 
 
 # ------------------------------------------------------------------------------ (g) misleading messages
+@pytest.mark.quick
 def test_a_splits_file_naming_a_missing_sequence_names_it(frames_100x130, tmp_path):
     import shutil
 
@@ -459,6 +477,7 @@ def _cam_to_cam(path: Path, *, R_rect0=None, focal=300.0) -> Path:
     return path
 
 
+@pytest.mark.quick
 @pytest.mark.parametrize("case,message", [
     ("zero rotation", "R_rect0 is not a rotation"),
     ("a reflection", "R_rect0 is not a rotation"),

@@ -47,6 +47,7 @@ def test_freed_memory_is_reused_without_page_faults():
     assert faults < 1000, faults          # 65,536 pages if the block were mapped in again
 
 
+@pytest.mark.quick
 @glibc_only
 def test_opt_out_leaves_glibc_defaults():
     kept, faults = _probe("system")

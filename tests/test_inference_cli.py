@@ -24,6 +24,7 @@ def _voxels(shape, seed=0):
     return [rng.standard_normal(shape).astype(np.float32) for _ in range(2)]
 
 
+@pytest.mark.slow
 def test_predictor_pads_crops_and_caches(tiny_dir):
     from ematch_jax.eval.predictor import Predictor
 
@@ -55,6 +56,7 @@ def test_predictor_pads_crops_and_caches(tiny_dir):
             v0, v1, task="flow")
 
 
+@pytest.mark.slow
 def test_predict_voxels_cli_x64(tiny_dir, tmp_path, capsys):
     import jax
 
@@ -132,6 +134,7 @@ def test_predict_mode_and_file_errors(tiny_dir, tmp_path, capsys):
     assert "no such model directory" in capsys.readouterr().err
 
 
+@pytest.mark.quick
 def test_import_official_errors(tmp_path, capsys):
     (tmp_path / "x.pth").write_bytes(b"nope")
     assert main(["import-official", str(tmp_path / "x.pth"), str(tmp_path / "out")]) == 1

@@ -49,6 +49,7 @@ def _reference_transform(img, p: AugmentParams):
     return out
 
 
+@pytest.mark.quick
 @pytest.mark.parametrize("p", [
     AugmentParams((20, 28), 1.37, 0.91, True, False, False, (16, 24), 2, 3),
     AugmentParams((20, 28), 0.8, 1.6, True, True, True, (16, 24), 1, 0),
@@ -60,6 +61,7 @@ def test_fused_resample_equals_resize_flip_crop(p):
     np.testing.assert_allclose(resample_image(img, p), _reference_transform(img, p), atol=1e-5)
 
 
+@pytest.mark.quick
 def test_resize_matches_opencv():
     from conftest import need_cv2
 
@@ -72,6 +74,7 @@ def test_resize_matches_opencv():
 
 
 # ------------------------------------------------------------------------------ sparse truth
+@pytest.mark.quick
 def test_sparse_points_move_and_scale():
     flow = np.zeros((10, 12, 2), np.float32)
     valid = np.zeros((10, 12), bool)
@@ -90,6 +93,7 @@ def test_sparse_points_move_and_scale():
     assert d[y, x] == pytest.approx(9.0) and dv.sum() == 1
 
 
+@pytest.mark.quick
 def test_flip_sign_rules():
     rng = np.random.default_rng(0)
     flow = rng.standard_normal((8, 10, 2)).astype(np.float32)
@@ -110,6 +114,7 @@ def test_flip_sign_rules():
     np.testing.assert_array_equal(resample_image(img, vf), img[::-1])
 
 
+@pytest.mark.quick
 def test_param_statistics_and_disparity_never_hflips():
     rng = np.random.default_rng(0)
     flow_p = [sample_params(rng, (120, 160), (64, 96), "flow") for _ in range(3000)]
@@ -147,6 +152,7 @@ def _bilinear(img, x, y):
             + (1 - a) * b * img[y0 + 1, x0] + a * b * img[y0 + 1, x0 + 1])
 
 
+@pytest.mark.quick
 @pytest.mark.parametrize("task", ["flow", "disparity"])
 def test_augmented_truth_stays_consistent_with_voxels(task):
     """Known motion: after any augmentation, warping by the transformed truth still aligns the views."""
@@ -176,6 +182,7 @@ def test_augmented_truth_stays_consistent_with_voxels(task):
     assert np.mean(errs) < 0.1 * np.mean(zero_errs)
 
 
+@pytest.mark.quick
 def test_crop_always_applied_with_padding():
     v0 = np.ones((20, 30, 2), np.float32)
     p = center_crop_params((20, 30), (32, 40))
@@ -223,6 +230,7 @@ def _same(a, b):
         np.testing.assert_array_equal(a[k], b[k])
 
 
+@pytest.mark.quick
 def test_batches_are_deterministic_and_resumable():
     ds = FakeDataset()
     kw = dict(batch_size=3, task="flow", crop_size=(16, 24), seed=7)
@@ -245,6 +253,7 @@ def test_batches_are_deterministic_and_resumable():
     assert not np.array_equal(other["v0"], b0["v0"])
 
 
+@pytest.mark.quick
 def test_epochs_are_permutations():
     ds = FakeDataset(n=10)
     loader = Loader(ds, batch_size=3, task="flow", seed=1)
@@ -260,6 +269,7 @@ def test_epochs_are_permutations():
     np.testing.assert_array_equal(tiny.indices(0), [0, 1, 0])  # smaller than a batch: wraps
 
 
+@pytest.mark.quick
 def test_no_augment_is_a_centre_crop_of_the_sample():
     ds = FakeDataset(task="disparity")
     loader = Loader(ds, batch_size=2, task="disparity", crop_size=(16, 24), augment=False, shuffle=False)
@@ -271,6 +281,7 @@ def test_no_augment_is_a_centre_crop_of_the_sample():
     np.testing.assert_array_equal(full["v1"][1], ds[3]["v1"])
 
 
+@pytest.mark.quick
 def test_iterate_epoch_covers_everything_in_order_with_metadata():
     ds = FakeDataset(n=7, with_gt=False)
     loader = Loader(ds, batch_size=3, task="flow", prefetch=2, num_threads=2)
@@ -285,6 +296,7 @@ def test_iterate_epoch_covers_everything_in_order_with_metadata():
         Loader(ds, batch_size=2, task="flow").batch(0)
 
 
+@pytest.mark.quick
 def test_prefetch_runs_ahead_and_close_stops():
     ds = FakeDataset(n=20)
     loader = Loader(ds, batch_size=2, task="flow", prefetch=4, num_threads=2)

@@ -77,6 +77,7 @@ def test_no_valid_pixel_gives_zero_loss_and_finite_grad(name, task):
     assert np.all(np.isfinite(np.asarray(g2)))
 
 
+@pytest.mark.quick
 def test_registry_and_defaults():
     assert get_loss(None, "flow") is l1_sequence_loss
     assert get_loss("default", "disparity") is smooth_l1_sequence_loss

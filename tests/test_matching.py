@@ -56,6 +56,7 @@ def feats(shape, seed=0, scale=1.0):
     return scale * rng.normal(size=shape), scale * rng.normal(size=shape)
 
 
+@pytest.mark.quick
 def test_registry():
     assert set(MATCHERS) == {"global_2d", "global_1d", "local_2d", "local_1d"}
     assert get_matcher("local_1d") is local_1d

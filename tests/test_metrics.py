@@ -25,6 +25,7 @@ def _flow_case():
     return pred, gt, valid
 
 
+@pytest.mark.quick
 def test_flow_metrics_hand_computed():
     pred, gt, valid = _flow_case()
     m = flow_metrics(pred, gt, valid)
@@ -43,6 +44,7 @@ def test_flow_metrics_hand_computed():
     assert all(np.isfinite(m[k]) for k in FLOW_COLUMNS)
 
 
+@pytest.mark.quick
 def test_flow_single_frame_and_default_valid():
     pred = np.zeros((2, 2, 2))
     gt = np.ones((2, 2, 2))
@@ -52,6 +54,7 @@ def test_flow_single_frame_and_default_valid():
     assert m["AE"] == pytest.approx(math.degrees(math.acos(1 / math.sqrt(3))))
 
 
+@pytest.mark.quick
 def test_angular_error_small_angles_accurate_in_float32():
     gt = np.array([[10.0, -3.0]], np.float32)
     pred = gt + np.array([[1e-3, 0.0]], np.float32)
@@ -64,6 +67,7 @@ def test_angular_error_small_angles_accurate_in_float32():
     assert angular_error_deg(gt, gt)[0] == 0.0
 
 
+@pytest.mark.quick
 def test_pooled_differs_from_per_frame():
     # frame 0: one valid pixel with EPE 4; frame 1: three valid pixels with EPE 0; frame 2: none valid
     pred = np.zeros((3, 1, 3, 2))
@@ -77,6 +81,7 @@ def test_pooled_differs_from_per_frame():
     np.testing.assert_allclose(m["frame_values"]["EPE"], [4.0, 0.0, 0.0])
 
 
+@pytest.mark.quick
 def test_no_valid_pixel_gives_zero_not_nan():
     m = flow_metrics(np.zeros((1, 2, 2, 2)), np.ones((1, 2, 2, 2)), np.zeros((1, 2, 2), bool))
     assert m["n_valid"] == 0
@@ -85,6 +90,7 @@ def test_no_valid_pixel_gives_zero_not_nan():
     assert d["n_valid"] == 0 and all(d[k] == 0.0 for k in DISPARITY_COLUMNS)
 
 
+@pytest.mark.quick
 def test_disparity_metrics_hand_computed():
     gt = np.array([[[10.0, 10.0, 10.0, 10.0, 0.0]]])  # last pixel: gt 0 = invalid by DSEC's rule
     pred = np.array([[[10.5, 11.0, 8.5, 13.0, 50.0]]])
@@ -98,6 +104,7 @@ def test_disparity_metrics_hand_computed():
     assert m2["MAE"] == pytest.approx(0.5) and m2["RMSE"] == pytest.approx(0.5)
 
 
+@pytest.mark.quick
 def test_jax_jit_matches_numpy():
     import jax
     import jax.numpy as jnp
@@ -118,6 +125,7 @@ def test_jax_jit_matches_numpy():
         assert float(dgot[k]) == pytest.approx(float(dref[k]), rel=1e-4, abs=1e-4)
 
 
+@pytest.mark.quick
 def test_accumulator_per_sequence_and_overall_in_one_pass():
     rng = np.random.default_rng(1)
     pred = rng.normal(size=(5, 3, 4, 2))
@@ -148,6 +156,7 @@ def test_accumulator_per_sequence_and_overall_in_one_pass():
     assert "overall" in table
 
 
+@pytest.mark.quick
 def test_accumulator_empty_and_nan():
     acc = MetricAccumulator("disparity")
     acc.add(np.ones((1, 2, 2)), np.zeros((1, 2, 2)), sequences="s")
@@ -163,6 +172,7 @@ def test_accumulator_empty_and_nan():
         MetricAccumulator("depth")
 
 
+@pytest.mark.quick
 def test_shape_errors():
     with pytest.raises(ValueError, match="does not match"):
         flow_metrics(np.zeros((1, 2, 2, 2)), np.zeros((1, 2, 3, 2)))

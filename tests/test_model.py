@@ -30,6 +30,7 @@ def _jit_forward(model, task, train):
 
 
 # ------------------------------------------------------------------ config
+@pytest.mark.quick
 def test_config_roundtrip_and_presets():
     cfg = get_config("paper", tasks=("flow",), compat="official")
     d = json.loads(json.dumps(cfg.to_dict()))
@@ -41,6 +42,7 @@ def test_config_roundtrip_and_presets():
     assert get_config("paper", multi_scale=False).final_factor == 8
 
 
+@pytest.mark.quick
 @pytest.mark.parametrize("overrides,match", [
     (dict(tasks=("optical",)), "tasks"),
     (dict(bins=16), "divisible by groups"),
@@ -59,6 +61,7 @@ def test_config_validation(overrides, match):
         get_config("huge")
 
 
+@pytest.mark.quick
 def test_input_checks():
     model = EMatch(get_config("tiny", tasks=("flow",)), rngs=nnx.Rngs(0))
     v0, v1 = _inputs(h=40)
@@ -72,6 +75,7 @@ def test_input_checks():
 
 
 # ------------------------------------------------------------- shapes/modes
+@pytest.mark.slow
 @pytest.mark.parametrize("compat,task", [("official", "flow"), ("corrected", "disparity")])
 def test_shapes_train_and_eval(compat, task):
     cfg = get_config("tiny", compat=compat)
@@ -108,6 +112,7 @@ def test_official_and_corrected_differ_only_where_documented():
     assert np.abs(do[1] - dc[1]).max() > 1e-6
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("compat", ["official", "corrected"])
 def test_dead_disparity_head_gets_a_gradient_only_when_corrected(compat):
     """A refinement head whose update drives every disparity below 0 predicts 0 in both modes; the
@@ -139,6 +144,7 @@ def _full_tiny_reference(task):
     return nnx.state(model, nnx.Param), fn(params, *_inputs())
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("switch", ["use_trn", "use_convgru", "use_sca", "use_self_attn", "use_cross_attn",
                                     "use_ffn", "use_position", "multi_scale", "use_refinement"])
 def test_ablation_switches_build_and_run(switch):
@@ -179,6 +185,7 @@ def test_ablation_switches_build_and_run(switch):
         assert cfg.num_predictions == 2
 
 
+@pytest.mark.slow
 def test_bfloat16_compute_float32_params():
     model = EMatch(get_config("tiny", dtype="bfloat16", tasks=("flow",), precision="default"), rngs=nnx.Rngs(0))
     assert all(x.dtype == jnp.float32 for x in jax.tree.leaves(nnx.state(model, nnx.Param)))
@@ -195,6 +202,7 @@ def test_bfloat16_compute_float32_params():
     assert 0 < err <= 0.02 * float(jnp.abs(ref).max()), err
 
 
+@pytest.mark.slow
 def test_jit_does_not_retrace_and_grads_flow():
     model = EMatch(get_config("tiny", tasks=("flow",), remat=True, multi_scale=False), rngs=nnx.Rngs(0))
     graphdef, params = nnx.split(model)
@@ -218,6 +226,7 @@ def test_jit_does_not_retrace_and_grads_flow():
 
 
 # --------------------------------------------------------------- gradients
+@pytest.mark.slow
 def test_check_grads_attention_and_convgru():
     from jax.test_util import check_grads
 

@@ -20,8 +20,6 @@ import pytest
 
 from conftest import suite_xla_flags
 
-pytestmark = pytest.mark.slow
-
 REPO = Path(__file__).resolve().parents[1]
 STEPS = 4
 LR = 4e-4  # the tiny recipe's peak learning rate
@@ -135,10 +133,12 @@ def runs(tmp_path_factory, synth_data):
     return {"root": root, "cache": cache, "one": root / "one", "two": root / "two", "outs": two}
 
 
+@pytest.mark.slow
 def test_two_processes_train_as_one_process_with_their_devices(runs):
     _assert_same_training(runs["one"], runs["two"], atol=1e-5)
 
 
+@pytest.mark.slow
 def test_only_process_0_writes_logs_and_exports_every_process_its_checkpoint_part(runs):
     work = runs["two"]
     (out0, err0), (out1, err1) = runs["outs"]
@@ -153,6 +153,7 @@ def test_only_process_0_writes_logs_and_exports_every_process_its_checkpoint_par
         assert sum(f.stat().st_size for f in (state / part).rglob("*") if f.is_file()) > 10_000, part
 
 
+@pytest.mark.slow
 def test_sigkill_of_one_process_then_restart_of_both_resumes_to_the_same_parameters(runs, synth_data):
     work, cache = runs["root"] / "killed", runs["cache"]
     port = free_port()
@@ -180,6 +181,7 @@ def test_sigkill_of_one_process_then_restart_of_both_resumes_to_the_same_paramet
     _assert_same_training(runs["two"], work, atol=1e-6)
 
 
+@pytest.mark.slow
 def test_unreachable_coordinator_fails_within_the_timeout_naming_the_address(tmp_path, synth_data):
     port = free_port()  # nobody listens there
     address = f"127.0.0.1:{port}"
@@ -197,6 +199,7 @@ def test_unreachable_coordinator_fails_within_the_timeout_naming_the_address(tmp
     assert not (tmp_path / "w" / "config.json").exists()
 
 
+@pytest.mark.quick
 def test_a_workdir_in_use_stops_every_process_with_process_0s_message(tmp_path, synth_data):
     """Process 0 alone takes the workdir's lock; when it cannot, the others stop too instead of waiting for it."""
     from ematch_jax.train.checkpointing import WorkdirLock

@@ -69,6 +69,7 @@ def test_flow_parity_with_release(root, release, dt):
             assert _rel(got, ref[i, 10 * j:10 * j + 10]).max() < 1e-4, (i, j, got, ref[i, 10 * j:10 * j + 10])
 
 
+@pytest.mark.quick
 def test_disparity_parity_with_release(root, release):
     nums = release["disp_depth_numbers"]
     ds = M.MVSECDisparity(root, "split1", frames=_range(nums))
@@ -92,6 +93,7 @@ def test_disparity_parity_with_release(root, release):
             assert _rel(got, ref[i, 4 * j:4 * j + 4]).max() < 1e-4, (i, j, got, ref[i, 4 * j:4 * j + 4])
 
 
+@pytest.mark.quick
 def test_accumulator_reports_sparse_outlier_and_release_print():
     acc = MM.MVSECAccumulator("flow")
     acc.add("a", 0, {"dense": {k: 1.0 for k in MM.FLOW_KEYS}, "sparse": {k: 3.0 for k in MM.FLOW_KEYS}})
@@ -102,6 +104,7 @@ def test_accumulator_reports_sparse_outlier_and_release_print():
     assert a["frames"] == 2 and a["frames_scored"]["sparse.EPE"] == 1 and "sparse.outlier" in s["notes"]
 
 
+@pytest.mark.quick
 def test_outdoor_rows_and_median():
     gt = np.ones((200, 4, 2))
     valid = np.ones((200, 4), bool)
@@ -133,6 +136,7 @@ def _one_line_naming(err, fragment):
     assert "\n" not in msg and fragment in msg, msg
 
 
+@pytest.mark.quick
 def test_missing_gt_or_calibration(tmp_path, root):
     with pytest.raises(DataError) as e:
         M.MVSECFlow(_link_fixture(tmp_path / "a", root, gt=False), "dt1", sequences=[SEQ], frames=(6, 8))
@@ -142,6 +146,7 @@ def test_missing_gt_or_calibration(tmp_path, root):
     _one_line_naming(e, "indoor_flying_calib.zip")
 
 
+@pytest.mark.quick
 def test_range_outside_recording_and_unknown_sequence(root):
     with pytest.raises(DataError) as e:
         M.MVSECFlow(root, "dt4", sequences=[SEQ], frames=(40, 60))
@@ -157,6 +162,7 @@ def test_range_outside_recording_and_unknown_sequence(root):
     _one_line_naming(e, "indoor_flying2_data.hdf5")
 
 
+@pytest.mark.quick
 def test_sequence_without_range_needs_frames(tmp_path, root):
     folder = _link_fixture(tmp_path, root, name="indoor_flying7")
     with pytest.raises(DataError) as e:
@@ -166,6 +172,7 @@ def test_sequence_without_range_needs_frames(tmp_path, root):
     assert len(M.MVSECDisparity(folder, "split1", sequences=["indoor_flying7"], frames="4:6")) == 2
 
 
+@pytest.mark.quick
 def test_events_not_n_by_4(tmp_path):
     import h5py
 

@@ -47,6 +47,7 @@ def test_eval_zero_flow_and_frames(tmp_path, mvsec_root):
     assert [f["frame"] for f in rep["frames"]] == [5, 6, 7]
 
 
+@pytest.mark.quick
 def test_eval_constant_disparity(tmp_path, mvsec_root, capsys):
     rc, rep = _eval(tmp_path, mvsec_root, "--split", "split1", "--baseline", "constant-disparity=12.5",
                     "--max-samples", "2")
@@ -82,6 +83,7 @@ def test_eval_and_predict_with_a_checkpoint(tmp_path, mvsec_root, tiny_model_dir
     assert (tmp_path / "p" / "indoor_flying1" / "000002.png").is_file()
 
 
+@pytest.mark.quick
 def test_eval_mvsec_errors(tmp_path, mvsec_root, capsys):
     rc, _ = _eval(tmp_path, mvsec_root, "--split", "val", "--baseline", "zero-flow")
     assert rc == 1 and "dt1, dt4, split1, split3" in capsys.readouterr().err
@@ -129,6 +131,7 @@ def test_unified_train_loop_on_mvsec(tmp_path, mvsec_root):
     assert s["steps"] == 2 and np.isfinite(s["final"]["flow/loss"]) and np.isfinite(s["final"]["disparity/loss"])
 
 
+@pytest.mark.quick
 def test_unified_training_sets_follow_the_release(mvsec_root):
     from ematch_jax.data import mvsec as M
 
@@ -157,6 +160,7 @@ def test_train_two_steps_on_mvsec(tmp_path, mvsec_root, capsys):
     assert rc == 1 and "no disparity training samples" in capsys.readouterr().err
 
 
+@pytest.mark.quick
 def test_mvsec_recipe_follows_the_release(tmp_path, mvsec_root, capsys):
     for task, split, crop, batch, steps in (("flow", "dt4", [256, 256], 8, 300000),
                                             ("disparity", "split3", [256, 320], 4, 200000),
@@ -173,6 +177,7 @@ def test_mvsec_recipe_follows_the_release(tmp_path, mvsec_root, capsys):
         assert cfg.schedule_total == cfg.steps + 10_000
 
 
+@pytest.mark.quick
 def test_show_voxels_and_cache_voxels(tmp_path, mvsec_root, capsys):
     out = tmp_path / "v.png"
     assert main(["show-voxels", "--data", str(mvsec_root), "--split", "split1", "--frames", "3:5", "--index", "1",

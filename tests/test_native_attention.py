@@ -102,6 +102,7 @@ def test_kernel_gradients_equal_float64_reference(g, l, m, c, w):
         np.testing.assert_array_equal(a, b)
 
 
+@pytest.mark.quick
 def test_row_tables_must_list_every_row_once():
     """Key rows shared by several groups (or not listed): the native attention refuses them (it is native in
     both passes, and its backward needs each key in one group); the model's attention never makes them."""
@@ -153,6 +154,7 @@ def test_cpu_ops_attention_uses_kernels(shift):
             assert NATIVE_TARGET not in _text(ours, *(jnp.asarray(t, jnp.float64) for t in args))
 
 
+@pytest.mark.quick
 def test_window_rows_are_the_rolled_windows():
     """window_rows lists the pixels of split_windows(roll(x)) in its order, each pixel once."""
     b, h, w, k = 2, 6, 8, 2
@@ -165,6 +167,7 @@ def test_window_rows_are_the_rolled_windows():
         assert sorted(rows.ravel()) == list(range(b * h * w))
 
 
+@pytest.mark.quick
 def test_kernel_refuses_inconsistent_shapes_and_rows():
     """The kernels check what they are given themselves (called here directly, past the Python checks)."""
     isa = need_native_kernels()

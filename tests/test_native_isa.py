@@ -18,6 +18,7 @@ AVX512 = frozenset({"avx512f", "avx2", "fma", "sse4_2"})
 AVX2 = frozenset({"avx2", "fma", "sse4_2"})
 
 
+@pytest.mark.quick
 @pytest.mark.parametrize("flags,asked,expected", [
     (AVX512, "auto", "avx512f"),        # the best set the CPU has
     (AVX512, "", "avx512f"),            # empty: 'auto'
@@ -33,6 +34,7 @@ def test_instruction_set_choice(monkeypatch, flags, asked, expected):
     assert native.instruction_set(asked) == expected
 
 
+@pytest.mark.quick
 def test_unknown_set_is_an_error_that_names_it(monkeypatch):
     """An unknown name is refused where it is given: ``CpuOptions(isa=...)`` and ``native.instruction_set``.
     (The former ``EMATCH_JAX_NATIVE_ISA`` variable, whose bad value ``available()`` turned into a warning and a
@@ -46,6 +48,7 @@ def test_unknown_set_is_an_error_that_names_it(monkeypatch):
         CpuOptions(isa=" AVX2 ")  # the options value takes exact names only
 
 
+@pytest.mark.quick
 def test_cpu_without_either_set_is_reported_quietly(monkeypatch):
     """No AVX-512F nor AVX2 + FMA: the reason, without a warning; ``cpu_ops`` raises it, ``--ops auto``
     (``resolve_ops('auto')``) runs ``Ops()`` and says why."""
@@ -66,6 +69,7 @@ def test_cpu_without_either_set_is_reported_quietly(monkeypatch):
     assert resolve_ops("xla") == Ops()
 
 
+@pytest.mark.quick
 def test_each_set_has_its_own_library():
     a, b = native.library_path("avx512f"), native.library_path("avx2")
     assert a != b and "avx512f" in a.name and "avx2" in b.name
@@ -131,6 +135,7 @@ def _check_build(isa: str) -> None:
     _close(matmul_tn(at, bt, isa=isa), jnp.einsum("ekm,ekn->emn", at, bt, precision="highest"), 2e-3)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("isa", list(native.INSTRUCTION_SETS))
 def test_each_build_runs_its_kernels_like_xla(isa):
     """``CpuOptions(isa=isa)`` builds (or reuses) that library, and its kernels give XLA's values and
@@ -154,6 +159,7 @@ def test_each_build_runs_its_kernels_like_xla(isa):
     _check_build(isa)
 
 
+@pytest.mark.quick
 def test_two_builds_side_by_side():
     """Models (here: two attention ops) built for different sets run in one process, even in one program:
     each calls its own library's targets, and they agree to rounding."""

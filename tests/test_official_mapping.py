@@ -81,6 +81,7 @@ def test_errors_name_missing_extra_and_misshaped():
         state_dict_to_params(nan, cfg)
 
 
+@pytest.mark.quick
 def test_infer_config_single_task_and_tiny():
     from flax import nnx
 

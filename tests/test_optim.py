@@ -23,6 +23,7 @@ def _torch_onecycle(step, total, max_lr, pct_start, div=25.0, final_div=1e4):
         start = end
 
 
+@pytest.mark.quick
 @pytest.mark.parametrize("total,pct", [(410_000, 0.01), (160_000, 0.0), (300, 0.05), (1000, 0.3)])
 def test_onecycle_matches_pytorch_formula(total, pct):
     sched = onecycle_schedule(total, 3e-4, pct_start=pct)
@@ -32,6 +33,7 @@ def test_onecycle_matches_pytorch_formula(total, pct):
     np.testing.assert_allclose(got, want, rtol=2e-5)
 
 
+@pytest.mark.quick
 def test_onecycle_landmarks_and_unified_pairs():
     sched = onecycle_schedule(1000, 1e-3, pct_start=0.1)
     assert float(sched(0)) == pytest.approx(1e-3 / 25)

@@ -10,6 +10,7 @@ from ematch_jax.cli import main
 from ematch_jax.errors import UserFacingError
 
 
+@pytest.mark.quick
 def test_unwritable_output_is_found_before_computing(tmp_path, capsys):
     """The output's folder is a file: refused at once (the checkpoint, which does not exist, is never read)."""
     blocker = tmp_path / "a_file"
@@ -24,6 +25,7 @@ def test_unwritable_output_is_found_before_computing(tmp_path, capsys):
         assert len(err) == 1 and f"cannot write the output: {blocker} is a file, not a folder" in err[0], err
 
 
+@pytest.mark.quick
 def test_read_only_and_full(tmp_path, monkeypatch, capsys):
     from ematch_jax.io import files
 
@@ -39,6 +41,7 @@ def test_read_only_and_full(tmp_path, monkeypatch, capsys):
         files.check_writable(out)
 
 
+@pytest.mark.quick
 def test_full_disk_while_writing_is_one_line(tmp_path, monkeypatch, capsys):
     """ENOSPC / EROFS / EACCES raised while a command runs (also wrapped by a library) end in one line."""
     import ematch_jax.cli.synth as synth

@@ -70,6 +70,7 @@ def test_param_counts():
         assert count_params(nnx.state(model, nnx.Param)) == n, tasks
 
 
+@pytest.mark.quick
 def test_infer_config_of_release(official):
     sd, cfg, _ = official
     from ematch_jax.model import get_config
@@ -109,6 +110,7 @@ def _check(out, parity, key, task, suffix, tol):
     assert np.abs(ref).max() > 10  # the fixture is not trivially small
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("ops_name", OPS)
 @pytest.mark.parametrize("task,a,b,key", CASES, ids=[c[0] for c in CASES])
 def test_parity_float32(official, parity_npz, task, a, b, key, ops_name):
@@ -126,6 +128,7 @@ def test_parity_float32(official, parity_npz, task, a, b, key, ops_name):
     assert err < TOL_F32, f"{task} eval mode: max error {err} (tolerance {TOL_F32})"
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("task,a,b,key", CASES[:1], ids=[c[0] for c in CASES[:1]])
 def test_parity_float32_winograd_everywhere(official, parity_npz, task, a, b, key):
     """Every 3x3 stride-1 convolution by Winograd F(2x2, 3x3) (``cpu_ops`` with every threshold 0), as the
@@ -143,6 +146,7 @@ def test_parity_float32_winograd_everywhere(official, parity_npz, task, a, b, ke
     _check(out, parity_npz, key, task, "", TOL_F32)
 
 
+@pytest.mark.slow
 @pytest.mark.fullsize
 @pytest.mark.parametrize("ops_name", OPS)
 @pytest.mark.parametrize("task,a,b,key", CASES, ids=[c[0] for c in CASES])

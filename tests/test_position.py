@@ -24,6 +24,7 @@ def encoding_loops(h, w, f, temperature=10000):
     return out
 
 
+@pytest.mark.quick
 def test_encoding_matches_loops():
     with jax.enable_x64(True):
         pe = jax.jit(lambda: sine_position_encoding(3, 5, num_pos_feats=8, dtype=jnp.float64))()
@@ -44,6 +45,7 @@ def test_encoding_matches_loops():
     np.testing.assert_allclose(pe32[0, 3, :2], [math.sin(a), math.cos(a)], atol=1e-6)
 
 
+@pytest.mark.quick
 @pytest.mark.parametrize("splits", [1, 2])
 def test_add_position_windows(splits):
     rng = np.random.default_rng(0)
@@ -116,6 +118,7 @@ def test_trig_modes():
         _mkl._load = real
 
 
+@pytest.mark.quick
 def test_config_position_trig():
     from ematch_jax.model import get_config
 

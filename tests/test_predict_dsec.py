@@ -54,6 +54,7 @@ def test_predict_dsec_sequence(synth_root, tiny_model_dir, reuse_predictor, tmp_
     assert manifest["flow_warp_score"]["frames"] == len(items) and len(manifest["checkpoint_parameters"]) == 32
 
 
+@pytest.mark.quick
 def test_predict_dsec_test_split_names_files_by_file_index(synth_root, tiny_model_dir, reuse_predictor, tmp_path):
     from ematch_jax.data.dsec import DSECFlow
 
@@ -96,6 +97,7 @@ def test_predict_raw_events_disparity_matches_dsec_reader(synth_root, tiny_model
     assert list(z["window0_us"]) == [t_us - 100_000, t_us] and z["num_events"].min() > 0
 
 
+@pytest.mark.quick
 def test_predict_raw_events_flow_default_target_window(synth_root, tiny_model_dir, reuse_predictor, tmp_path):
     from ematch_jax.data.dsec import DSECFlow
 
@@ -113,6 +115,7 @@ def test_predict_raw_events_flow_default_target_window(synth_root, tiny_model_di
     assert z["flow"].shape == (64, 64, 2)
 
 
+@pytest.mark.quick
 @pytest.mark.parametrize("extra, message", [
     (["--task", "flow"], "needs the window"),
     (["--task", "flow", "--t0", "10", "--t1", "5"], "must be after"),
@@ -130,6 +133,7 @@ def test_predict_raw_events_argument_errors(synth_root, tiny_model_dir, tmp_path
     assert not (tmp_path / "o").exists()
 
 
+@pytest.mark.quick
 def test_predict_raw_events_file_errors(synth_root, tiny_model_dir, reuse_predictor, tmp_path, capsys):
     missing = tmp_path / "nope.h5"
     assert main(["predict", "--checkpoint", str(tiny_model_dir), "--task", "flow", "--events-h5", str(missing),
@@ -148,6 +152,7 @@ def test_predict_raw_events_file_errors(synth_root, tiny_model_dir, reuse_predic
     capsys.readouterr()
 
 
+@pytest.mark.quick
 def test_run_dsec_api_limits_and_no_pictures(synth_root, tiny_model_dir, reuse_predictor, tmp_path):
     import argparse
 

@@ -96,6 +96,7 @@ def assert_same(got, want):
     assert np.array_equal(got["x"].astype(np.int64), want["x"])      # exact integers, not just close
 
 
+@pytest.mark.quick
 @pytest.mark.parametrize("kind", list(WRITERS))
 def test_roundtrip_bit_for_bit(kind, tmp_path):
     name, write, fmt = WRITERS[kind]
@@ -124,6 +125,7 @@ def test_roundtrip_bit_for_bit(kind, tmp_path):
             assert_same(got, brute(ev, s, e))
 
 
+@pytest.mark.quick
 @pytest.mark.parametrize("kind", ["evt3", "npz", "dsec-h5"])
 def test_empty_windows(kind, tmp_path):
     name, write, _ = WRITERS[kind]
@@ -149,6 +151,7 @@ def _cut(path: Path, keep: int) -> None:
     path.write_bytes(data[:keep])
 
 
+@pytest.mark.quick
 @pytest.mark.parametrize("kind,cut", [("evt3", lambda n: n - 1), ("evt2", lambda n: n - 2),
                                       ("dat", lambda n: n - 3), ("aedat4", lambda n: n // 2),
                                       ("csv-faery", lambda n: n // 2), ("npz", lambda n: n // 2),
@@ -166,6 +169,7 @@ def test_truncated_file(kind, cut, tmp_path):
     assert str(path) in str(e.value) and "truncated" in str(e.value), str(e.value)
 
 
+@pytest.mark.quick
 def test_truncated_es_gives_a_prefix(tmp_path):
     """ES has no word size: a partial last event cannot be seen, faery drops it (documented)."""
     name, write, _ = WRITERS["es"]
@@ -180,6 +184,7 @@ def test_truncated_es_gives_a_prefix(tmp_path):
     assert_same(got, {k: v[:n] for k, v in ev.items()})
 
 
+@pytest.mark.quick
 def test_unknown_and_mislabelled_files(tmp_path):
     cases = {"notes.xyz": b"hello", "rec.aedat4": b"not an aedat file", "old.aedat": b"#!AER-DAT2.0\r\n...",
              "rec.npz": b"garbage", "empty.raw": b""}
@@ -200,6 +205,7 @@ def test_unknown_and_mislabelled_files(tmp_path):
         open_recording(tmp_path / "missing.raw")
 
 
+@pytest.mark.quick
 def test_evt21_is_refused(tmp_path):
     need_faery()
     path = tmp_path / "rec.raw"
@@ -208,6 +214,7 @@ def test_evt21_is_refused(tmp_path):
         open_recording(path)
 
 
+@pytest.mark.quick
 def test_no_events(tmp_path):
     path = tmp_path / "rec.csv"
     path.write_text("t,x,y,p\n")
@@ -215,6 +222,7 @@ def test_no_events(tmp_path):
         open_recording(path)
 
 
+@pytest.mark.quick
 def test_backwards_timestamps(tmp_path, monkeypatch):
     ev = random_events(seed=7)
     ev["t"][1500] = ev["t"][1499] - 3
@@ -238,6 +246,7 @@ def test_backwards_timestamps(tmp_path, monkeypatch):
         open_recording(npz).t_end_us
 
 
+@pytest.mark.quick
 def test_sensor_size_and_coordinates(tmp_path):
     ev = random_events(seed=8)
     path = tmp_path / "rec.csv"
@@ -259,6 +268,7 @@ def test_sensor_size_and_coordinates(tmp_path):
         open_recording(tmp_path / "k.npz")
 
 
+@pytest.mark.quick
 def test_npz_bool_polarity_and_dsec_rectified(tmp_path):
     ev = random_events(seed=9)
     np.savez(tmp_path / "b.npz", t=ev["t"], x=ev["x"].astype(np.uint16), y=ev["y"].astype(np.uint16),

@@ -50,22 +50,32 @@ def synth_data(tmp_path_factory):
     return out
 
 
+@pytest.mark.slow
 def test_sigkill_then_resume_matches_uninterrupted_run(tmp_path, synth_data):
     env = _env(tmp_path / "xla")
-    ref = subprocess.run(_cmd(synth_data, tmp_path / "ref"), env=env, capture_output=True, text=True, timeout=600)
-    assert ref.returncode == 0, ref.stderr[-3000:]
-
+    # the uninterrupted run and the one to be killed side by side (each compiles on its own core)
+    ref = subprocess.Popen(_cmd(synth_data, tmp_path / "ref"), env=env, stdout=subprocess.DEVNULL,
+                           stderr=subprocess.PIPE, text=True)
     work = tmp_path / "killed"
     proc = subprocess.Popen(_cmd(synth_data, work), env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    ckdir = work / "checkpoints"
-    deadline = time.time() + 300
-    while time.time() < deadline and proc.poll() is None:
-        if ckdir.is_dir() and any(p.name.isdigit() for p in ckdir.iterdir()):
-            break
-        time.sleep(0.02)
-    assert proc.poll() is None, "the run ended before its first checkpoint could be seen: " + proc.stderr.read()[-2000:]
-    os.kill(proc.pid, signal.SIGKILL)
-    proc.wait()
+    killed = False
+    try:
+        ckdir = work / "checkpoints"
+        deadline = time.time() + 300
+        while time.time() < deadline and proc.poll() is None:
+            if ckdir.is_dir() and any(p.name.isdigit() for p in ckdir.iterdir()):
+                break
+            time.sleep(0.02)
+        assert proc.poll() is None, "the run ended before its first checkpoint could be seen: " + proc.stderr.read()[-2000:]
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+        killed = True
+    finally:
+        if not killed:  # failed before the kill: stop both
+            for p in (ref, proc):
+                p.kill()
+    ref_err = ref.communicate(timeout=600)[1]
+    assert ref.returncode == 0, ref_err[-3000:]
     assert not (work / "export" / "last").exists(), "killed too late to test anything"
     # a save torn by a kill leaves a temporary folder: it must be ignored
     torn = ckdir / "5.orbax-checkpoint-tmp-1234567890"
@@ -86,6 +96,7 @@ def test_sigkill_then_resume_matches_uninterrupted_run(tmp_path, synth_data):
     assert steps == sorted(set(steps)) and steps[-1] == 6
 
 
+@pytest.mark.quick
 def test_torn_save_is_ignored_and_last_good_restores(tmp_path):
     """A temporary (unfinished) Orbax step folder never shadows the last complete checkpoint."""
     from ematch_jax.train.checkpointing import TrainCheckpoints

@@ -56,6 +56,7 @@ def test_splits_and_lengths(root, generator):
     assert item["v0"].shape == (H, W, 15) and int(item["file_index"]) == 2
 
 
+@pytest.mark.quick
 def test_flow_items_match_the_generator(root, generator):
     from ematch_jax.data.dsec import DSECFlow
 
@@ -84,6 +85,7 @@ def test_flow_items_match_the_generator(root, generator):
     assert np.mean(gains) > 0.15 and min(gains) > 0.05
 
 
+@pytest.mark.quick
 def test_disparity_items_match_the_generator(root, generator):
     from ematch_jax.data.dsec import DSECDisparity
 
@@ -106,6 +108,7 @@ def test_disparity_items_match_the_generator(root, generator):
         assert c_gt > c_zero + 0.15
 
 
+@pytest.mark.quick
 def test_test_split_ground_truth_extra(root):
     from ematch_jax.data.dsec import DSECFlow
 
@@ -120,6 +123,7 @@ def test_test_split_ground_truth_extra(root):
     assert np.abs(item["flow"][valid] - exact[valid]).max() <= 1 / 128
 
 
+@pytest.mark.quick
 def test_loader_over_the_reader(root):
     from ematch_jax.data.dsec import DSECFlow
     from ematch_jax.data.loader import Loader

@@ -51,6 +51,7 @@ BAD_SETTINGS = {
 }
 
 
+@pytest.mark.quick
 @pytest.mark.parametrize("item", sorted(BAD_SETTINGS))
 def test_bad_setting_is_a_one_line_error_naming_key_and_allowed_values(item):
     with pytest.raises(UserFacingError) as info:
@@ -62,6 +63,7 @@ def test_bad_setting_is_a_one_line_error_naming_key_and_allowed_values(item):
         assert fragment in msg, (item, msg)
 
 
+@pytest.mark.quick
 def test_every_field_has_a_rule_and_values_parse_strictly_by_type():
     from ematch_jax.train.recipes import FIELD_RULES
 
@@ -81,6 +83,7 @@ def test_every_field_has_a_rule_and_values_parse_strictly_by_type():
             get_recipe("tiny", **kw)
 
 
+@pytest.mark.quick
 def test_model_config_checks_types():
     from ematch_jax.model import get_config
 
@@ -92,6 +95,7 @@ def test_model_config_checks_types():
         get_config("tiny", dtype="fp8")
 
 
+@pytest.mark.quick
 def test_num_devices_above_what_exists_says_how_many_exist():
     import jax
 
@@ -104,6 +108,7 @@ def test_num_devices_above_what_exists_says_how_many_exist():
     assert f"num_devices={n + 1}" in msg and f"expected 1 to {n}" in msg and f"has {n} " in msg
 
 
+@pytest.mark.quick
 def test_cli_batch_size_is_checked_before_anything_is_written(tmp_path, capsys):
     from ematch_jax.cli import main
 
@@ -144,6 +149,7 @@ class _Frames:
                 "valid": np.ones((self.h, self.w), bool), "sequence": "s"}
 
 
+@pytest.mark.quick
 def test_crop_larger_than_the_frames_is_refused():
     from ematch_jax.data.loader import Loader
 
@@ -169,6 +175,7 @@ def _parsers():
         yield name, parser
 
 
+@pytest.mark.quick
 def test_one_quiet_flag_and_help_for_every_task():
     with_task, with_flag = set(), set()
     for name, parser in _parsers():
@@ -195,6 +202,7 @@ def test_one_quiet_flag_and_help_for_every_task():
         assert getattr(parsers[name].parse_args(base), dest) is False and dest in actions
 
 
+@pytest.mark.quick
 def test_version(capsys):
     from importlib.metadata import version
 
@@ -207,6 +215,7 @@ def test_version(capsys):
 
 
 # ------------------------------------------------------------------------------ progress stages
+@pytest.mark.quick
 def test_progress_bar_shows_its_stage():
     from tqdm import tqdm
 
@@ -221,6 +230,7 @@ def test_progress_bar_shows_its_stage():
     bar.close()
 
 
+@pytest.mark.quick
 def test_eval_bar_says_compiling_until_the_first_prediction(capsys):
     from ematch_jax.eval.evaluation import evaluate, zero_flow_predictor
 

@@ -28,8 +28,9 @@ SCRIPT = textwrap.dedent(
     from ematch_jax.train.step import jit_train_step, make_train_step
     from ematch_jax.train.trainer import init_model
 
-    # float64, so that the only difference left (the order of the cross-device reductions) is ~1e-15
-    cfg = get_config("tiny", num_blocks=1, multi_scale=False, tasks=("flow",), dtype="float64")
+    # float64, so that the only difference left (the order of the cross-device reductions) is ~1e-15; one scale and
+    # no ConvGRU in the encoder, to compile in seconds (the data parallelism does not depend on the architecture)
+    cfg = get_config("tiny", num_blocks=1, multi_scale=False, use_convgru=False, tasks=("flow",), dtype="float64")
     graphdef, params = init_model(cfg, 0)
     params = jax.tree.map(lambda x: np.asarray(x, np.float64), jax.device_get(params))  # host copy per mesh
     sched = onecycle_schedule(100, 4e-4, pct_start=0.05)
@@ -95,6 +96,7 @@ SCRIPT = textwrap.dedent(
 )
 
 
+@pytest.mark.slow
 def test_eight_devices_equal_one_device():
     env = dict(os.environ)
     env["XLA_FLAGS"] = suite_xla_flags("--xla_force_host_platform_device_count=8")
@@ -144,6 +146,7 @@ def _assert_fsdp_step_equals_replicated(f):
     assert sum(leaf["scale"] > 0.0 for k, leaf in leaves.items() if k.startswith(".params")) > 10
 
 
+@pytest.mark.quick
 def test_batch_divisibility_is_checked():
     from ematch_jax.train.sharding import local_batch_size, make_mesh
 

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from conftest import need_native_kernels, suite_xla_flags
+from conftest import need_native_kernels
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -113,10 +113,28 @@ SCRIPT = textwrap.dedent(
 )
 
 
+@pytest.mark.quick
+def test_batch_axes_split_only_over_meshes_that_divide_the_batch():
+    """Where :func:`per_batch_shard` splits a batch: no mesh, or a mesh of one device, calls the kernel directly
+    (the one-device program unchanged); a function of the batch is then the plain call's."""
+    import jax
+    import numpy as np
+    from ematch_jax.kernels.batch_shards import batch_axes, per_batch_shard
+    from ematch_jax.train.sharding import make_mesh
+
+    assert batch_axes(8) == ()
+    with jax.set_mesh(make_mesh(1)):
+        assert batch_axes(8) == ()
+        x = np.arange(24, dtype=np.float32).reshape(4, 6)
+        out = jax.jit(lambda a, w: per_batch_shard(lambda a, w: a * w, a, w, batched=(True, False)))(x, x[0])
+    np.testing.assert_array_equal(np.asarray(out), x * x[0])
+
+
+@pytest.mark.slow
 def test_kernels_on_eight_devices_equal_one_device():
     need_native_kernels()
     env = dict(os.environ)
-    env["XLA_FLAGS"] = suite_xla_flags("--xla_force_host_platform_device_count=8")
+    env["XLA_FLAGS"] = "--xla_force_host_platform_device_count=8"
     env["JAX_PLATFORMS"] = "cpu"
     env.pop("JAX_ENABLE_X64", None)
     env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")

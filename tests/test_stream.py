@@ -22,6 +22,7 @@ def moving_bar_events(seconds: float = 0.75, speed_px_s: float = 40.0, seed: int
     return {"t": t.astype(np.int64), "x": x.astype(np.int64), "y": y.astype(np.int64), "p": edge.astype(np.int8)}
 
 
+@pytest.mark.slow
 def test_feature_reuse_equals_the_whole_network(tiny_model_dir, cached_predictors):
     """Each window encoded once and paired (batch 3 over 7 windows, lag 2, partial last batch) gives the flows
     of the whole network run on each pair (40x52: padded to the stride and cropped back)."""
@@ -49,6 +50,7 @@ def test_feature_reuse_equals_the_whole_network(tiny_model_dir, cached_predictor
         WindowGrid(0, 10, 30_000, 20_000)
 
 
+@pytest.mark.slow
 def test_predict_recording_cli(tiny_model_dir, cached_predictors, tmp_path, capsys):
     """346x260 in, 346x260 out: flow.h5 with one flow per window pair, scores, frames, a video, summary.json."""
     import h5py
@@ -82,6 +84,7 @@ def test_predict_recording_cli(tiny_model_dir, cached_predictors, tmp_path, caps
     assert "--dt 'fast': expected a duration" in capsys.readouterr().err
 
 
+@pytest.mark.quick
 def test_rectify_map_inverts_the_camera_model():
     """The map of a distorted, rotated camera sends each raw pixel to the rectified point that the forward
     model (rotate back, radtan distortion, raw K) brings back onto that pixel."""
@@ -106,6 +109,7 @@ def test_rectify_map_inverts_the_camera_model():
     np.testing.assert_allclose(K[1, 1] * yd + K[1, 2], yy.ravel(), atol=1e-3)
 
 
+@pytest.mark.slow
 def test_stereo_rig_disparity(tiny_model_dir, cached_predictors, tmp_path, capsys):
     """Two recordings of a synthetic rectified pair and its calibration (DSEC's cam_to_cam.yaml): the
     disparities are the network's on the DSEC reader's voxels of the same windows."""

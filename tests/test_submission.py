@@ -66,6 +66,7 @@ def _write_png(path: Path, arr: np.ndarray, bitdepth=16, **kw) -> None:
         png.Writer(w, h, bitdepth=bitdepth, greyscale=greyscale, alpha=alpha, **kw).write(f, arr.reshape(h, w * planes))
 
 
+@pytest.mark.quick
 def test_read_file_indices_and_expected(tmp_path):
     root = _dsec_root(tmp_path)
     assert expected_files(root, "flow") == FLOW_SEQS
@@ -87,11 +88,13 @@ def test_read_file_indices_and_expected(tmp_path):
         expected_files(tmp_path / "nowhere", "flow")
 
 
+@pytest.mark.quick
 def test_size_defaults_to_dsec(tmp_path):
     root = _dsec_root(tmp_path, rectify=False)
     assert expected_size(root, "disparity") == (480, 640)
 
 
+@pytest.mark.quick
 @pytest.mark.parametrize("task", ["flow", "disparity"])
 def test_valid_submission_passes_folder_and_zip(tmp_path, task):
     root = _dsec_root(tmp_path)
@@ -106,6 +109,7 @@ def test_valid_submission_passes_folder_and_zip(tmp_path, task):
     assert not (tmp_path / "sub.zip.tmp").exists()
 
 
+@pytest.mark.quick
 def test_flow_defects_all_reported(tmp_path):
     root = _dsec_root(tmp_path)
     sub = _valid_submission(tmp_path / "sub", "flow")
@@ -140,6 +144,7 @@ def test_flow_defects_all_reported(tmp_path):
     assert {"flow-third-channel", "channels", "unreadable-png"} == _kinds(rep2), format_report(rep2)
 
 
+@pytest.mark.quick
 def test_missing_sequence_and_wrapped_zip(tmp_path):
     root = _dsec_root(tmp_path)
     sub = _valid_submission(tmp_path / "wrap" / "submission", "flow")
@@ -159,6 +164,7 @@ def test_missing_sequence_and_wrapped_zip(tmp_path):
     assert "root" in format_report(rep)
 
 
+@pytest.mark.quick
 def test_disparity_defects(tmp_path):
     root = _dsec_root(tmp_path)
     sub = _valid_submission(tmp_path / "sub", "disparity")
@@ -191,6 +197,7 @@ class _FakeTestSet:
         return {"v0": v, "v1": v + 1, "sequence": s, "file_index": np.int64(fi)}
 
 
+@pytest.mark.quick
 def test_write_submission_values_resume_and_check(tmp_path):
     root = _dsec_root(tmp_path)
     calls = []
@@ -237,6 +244,7 @@ def test_write_submission_values_resume_and_check(tmp_path):
         write_submission(flow_fn, _FakeTestSet(FLOW_SEQS), "flow", tmp_path / "sz", progress=False, size=(480, 640))
 
 
+@pytest.mark.quick
 def test_check_submission_cli(tmp_path, capsys):
     from ematch_jax.cli import main
 

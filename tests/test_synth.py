@@ -31,6 +31,7 @@ def scene():
 
 
 # ------------------------------------------------------------------------------ geometry
+@pytest.mark.quick
 def test_frame_renderer_matches_raycast(scene):
     rig = scene.rig
     rect = rig.rectify_map()
@@ -48,6 +49,7 @@ def _texture_point(scene, x, y, t, camera="left"):
     return hit["sid"][0], hit["tu"][0], hit["tv"][0]
 
 
+@pytest.mark.quick
 def test_flow_moves_each_pixel_to_the_same_surface_point(scene):
     t0, t1 = 0.3, 0.4
     flow, ok = scene.flow(t0, t1)
@@ -63,6 +65,7 @@ def test_flow_moves_each_pixel_to_the_same_surface_point(scene):
     assert np.median(np.abs(u2 - u0)) > 0.5
 
 
+@pytest.mark.quick
 def test_disparity_matches_the_right_view(scene):
     disp, ok = scene.disparity(0.5)
     assert ok.mean() > 0.5
@@ -76,6 +79,7 @@ def test_disparity_matches_the_right_view(scene):
                                                                       np.array([0.5]))["depth"][0], rtol=1e-9)
 
 
+@pytest.mark.quick
 def test_ranges_scale_with_resolution():
     """DSEC's ranges at 640 px width (disparity up to about 90 px, flows of 30 px per 100 ms), scaled with
     the width, over a few scenes at two resolutions."""
@@ -93,6 +97,7 @@ def test_ranges_scale_with_resolution():
     assert d.min() > 1.5 and np.median(d) > 4 and np.percentile(d, 99) > 40 and d.max() < 120
 
 
+@pytest.mark.quick
 def test_textures_photos_and_the_held_out_set():
     """Training scenes mix procedural textures with crops of the training photos; the held-out set only
     ever uses the held-out photos (the two lists are disjoint and every photo loads offline)."""
@@ -113,6 +118,7 @@ def test_textures_photos_and_the_held_out_set():
 
 
 # ------------------------------------------------------------------------------ events
+@pytest.mark.quick
 def test_event_sim_linear_ramp_counts_and_times():
     """One pixel whose log intensity rises 1.0 per ms for 1 ms, another that falls: exact crossings."""
     times = np.array([0, 1000], np.int64)
@@ -130,6 +136,7 @@ def test_event_sim_linear_ramp_counts_and_times():
     assert np.all(np.diff(t) >= 0)
 
 
+@pytest.mark.quick
 def test_event_sim_refractory_and_noise():
     times = np.arange(0, 10_001, 500, dtype=np.int64)
 
@@ -149,6 +156,7 @@ def test_event_sim_refractory_and_noise():
     assert np.all(np.diff(t_noise) >= 0)
 
 
+@pytest.mark.quick
 def test_event_sim_unequal_thresholds_and_hot_pixels():
     times = np.arange(0, 10_001, 500, dtype=np.int64)
 
@@ -167,6 +175,7 @@ def test_event_sim_unequal_thresholds_and_hot_pixels():
     assert all(np.unique(p[pix == h]).size == 1 for h in hot)  # one polarity each
 
 
+@pytest.mark.quick
 def test_sensor_is_drawn_per_sequence_within_its_ranges():
     from ematch_jax.data.synth import DSEC_SENSOR
 
@@ -182,6 +191,7 @@ def test_sensor_is_drawn_per_sequence_within_its_ranges():
     assert fixed["contrast"] == fixed["contrast_off"] == 0.25
 
 
+@pytest.mark.quick
 def test_simulation_is_deterministic():
     rig = Rig.for_size(40, 48)
     a = simulate_sequence(5, 0, "train", rig, duration_s=0.3)
@@ -235,6 +245,7 @@ def test_layout_and_event_files(dataset):
         assert (root / "test_ground_truth/disparity/synth_test_00/disparity/event" / f"{i:06d}.png").is_file()
 
 
+@pytest.mark.quick
 def test_ground_truth_files_are_the_generator_truth(dataset):
     root, info = dataset
     facts = info["sequences"][0]
@@ -265,6 +276,7 @@ def test_ground_truth_files_are_the_generator_truth(dataset):
         assert np.abs(d_png[dvalid] - exact[dvalid]).max() <= 1 / 512 + 1e-6
 
 
+@pytest.mark.quick
 def test_refuses_foreign_folder_and_replaces_its_own(tmp_path):
     foreign = tmp_path / "foreign"
     foreign.mkdir()
@@ -282,6 +294,7 @@ def test_refuses_foreign_folder_and_replaces_its_own(tmp_path):
         write_dataset(tmp_path / "x", sequences=1, duration_s=0.1, height=32, width=48)
 
 
+@pytest.mark.quick
 def test_cli(tmp_path, capsys):
     from ematch_jax.cli import main
 
@@ -297,6 +310,7 @@ def test_cli(tmp_path, capsys):
     assert "not empty" in capsys.readouterr().err
 
 
+@pytest.mark.quick
 def test_heldout_benchmark_is_its_own_set_and_is_reused_only_when_it_matches(tmp_path):
     from ematch_jax.eval.heldout import build_heldout, heldout_matches, heldout_settings
 

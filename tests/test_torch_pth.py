@@ -110,6 +110,7 @@ def write_pth(path, obj, storages, *, top="archive", byteorder="little", drop=()
 # --------------------------------------------------------------------------------- the real fixture
 
 
+@pytest.mark.quick
 def test_official_fixture_weights():
     path = official_fixture("weights.pth")
     sd = load_state_dict(path)
@@ -130,6 +131,7 @@ def test_official_fixture_weights():
 # ------------------------------------------------------------------------------------- hand-built
 
 
+@pytest.mark.quick
 def test_views_offsets_dtypes_and_wrappers(tmp_path):
     import ml_dtypes
 
@@ -179,6 +181,7 @@ def _small(tmp_path, name="t.pth", **kw):
     return write_pth(tmp_path / name, {"w": T("0", (2, 3))}, storages, **kw)
 
 
+@pytest.mark.quick
 @pytest.mark.parametrize(
     "make, message",
     [
@@ -201,6 +204,7 @@ def test_bad_files_raise_checkpoint_error(tmp_path, make, message):
     assert str(path) in str(e.value) and message in str(e.value)
 
 
+@pytest.mark.quick
 def test_missing_file(tmp_path):
     with pytest.raises(CheckpointError, match="no such file"):
         load_state_dict(tmp_path / "nope.pth")
@@ -224,6 +228,7 @@ def _evil_pickle():
     return b"\x80\x02cos\nsystem\nX\x0b\x00\x00\x00touch PWNEDq\x00\x85R."
 
 
+@pytest.mark.quick
 def test_evil_pickle_is_never_executed(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     path = _small(tmp_path, pkl=_evil_pickle())
@@ -232,6 +237,7 @@ def test_evil_pickle_is_never_executed(tmp_path, monkeypatch):
     assert not (tmp_path / "PWNED").exists()
 
 
+@pytest.mark.quick
 def test_legacy_format(tmp_path):
     """The pre-zip ``torch.save`` layout: magic, protocol, sys info, object, keys, raw storages."""
     data = np.arange(12, dtype=np.float32) - 3.0
@@ -276,6 +282,7 @@ def test_legacy_format(tmp_path):
         load_state_dict(path)
 
 
+@pytest.mark.quick
 def test_numpy_scalars_and_plain_containers(tmp_path):
     """Training checkpoints carry NumPy scalars and plain containers beside the tensors."""
     extra = {"step": np.int64(5), "lr": np.float32(0.5), "hist": [1, 2.5, "x"], "flags": (True, None)}

@@ -10,6 +10,7 @@ from ematch_jax.cli import main
 from ematch_jax.train.recipes import RECIPES, apply_overrides, get_recipe, parse_value
 
 
+@pytest.mark.quick
 def test_recipes_match_the_release():
     s1, s2 = get_recipe("paper-stage1"), get_recipe("paper-stage2")
     assert (s1.steps, s1.crop, s1.batch_size, s1.lr, s1.pct_start) == (400_000, (288, 384), 4, 3e-4, 0.01)
@@ -22,6 +23,7 @@ def test_recipes_match_the_release():
     assert get_recipe("tiny", mode="disparity").model_config().tasks == ("disparity",)
 
 
+@pytest.mark.quick
 def test_set_overrides_parse_and_reach_the_model():
     cfg = apply_overrides(get_recipe("tiny"), ["crop=64x96", "lr=1e-4", "model.use_sca=false", "model.remat=true",
                                                 "model.dtype=bfloat16", "val_max_samples=null", "loss_flow=l2"])
@@ -35,6 +37,7 @@ def test_set_overrides_parse_and_reach_the_model():
         apply_overrides(cfg, ["model.nonsense=1"])
 
 
+@pytest.mark.quick
 def test_print_config_and_clear_errors(tmp_path, capsys):
     rc = main(["train", "--data", str(tmp_path), "--task", "unified", "--workdir", str(tmp_path / "w"), "--steps", "7",
                "--set", "model.use_ffn=false", "--print-config"])
@@ -45,6 +48,7 @@ def test_print_config_and_clear_errors(tmp_path, capsys):
     assert rc == 1 and "unknown training setting" in capsys.readouterr().err
 
 
+@pytest.mark.quick
 def test_changed_settings_refuse_to_resume(tmp_path, capsys):
     from ematch_jax.train.trainer import check_or_write_config
 

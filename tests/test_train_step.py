@@ -82,6 +82,7 @@ def test_other_task_head_is_frozen_and_unified_updates_both():
     assert all(np.any(_leaves(su.params, "refine_flow")[k] != f0[k]) for k in f0)
 
 
+@pytest.mark.quick
 def test_nonfinite_update_is_skipped():
     jitted, state, mesh, _ = _setup(("flow",))
     bad = _batch("flow")
@@ -95,6 +96,7 @@ def test_nonfinite_update_is_skipped():
     assert float(m["flow/skipped"]) == 0.0 and np.isfinite(float(m["flow/loss"]))
 
 
+@pytest.mark.quick
 def test_frozen_mask_names():
     _, params = nnx.split(StandIn(rngs=nnx.Rngs(0)))
     mask = frozen_mask(params, "flow")

@@ -45,6 +45,7 @@ def test_resize_matches_interpolate_loops(size, align_corners):
         np.testing.assert_allclose(out, interpolate_loops(x, size, align_corners), atol=1e-12)
 
 
+@pytest.mark.quick
 def test_resize_known_values():
     x = jnp.asarray([0.0, 1.0], jnp.float32).reshape(1, 1, 2, 1)
     up_true = resize_bilinear(x, (1, 4), align_corners=True)[0, 0, :, 0]

@@ -13,6 +13,7 @@ def _read_png(path):
     return np.vstack([np.asarray(r, np.uint8) for r in rows]).reshape(h, w, 4)
 
 
+@pytest.mark.quick
 def test_colorwheel_segments():
     wheel = viz.make_colorwheel()
     assert wheel.shape == (55, 3)
@@ -25,6 +26,7 @@ def test_colorwheel_segments():
     assert wheel.min() >= 0 and wheel.max() <= 255
 
 
+@pytest.mark.quick
 def test_flow_to_rgb_directions_and_saturation():
     flow = np.array([[[0.0, 0.0], [1.0, 0.0], [-1.0, 0.0], [0.0, -1.0], [0.0, 1.0], [3.0, 0.0]]])
     img = viz.flow_to_rgb(flow, max_radius=1.0)
@@ -45,6 +47,7 @@ def test_flow_to_rgb_directions_and_saturation():
         viz.flow_to_rgb(np.zeros((2, 2, 3)))
 
 
+@pytest.mark.quick
 def test_disparity_and_voxel_pictures():
     disp = np.array([[0.0, 5.0, 10.0, np.nan]])
     img = viz.disparity_to_rgb(disp, vmax=10.0, valid=np.array([[False, True, True, True]]))

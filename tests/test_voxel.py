@@ -43,6 +43,7 @@ def test_parity_with_release(parity_npz):
     np.testing.assert_allclose(voxel_grid_numpy(*ev.T, bins=15, height=64, width=96), ref, atol=1e-6, rtol=0)
 
 
+@pytest.mark.quick
 @pytest.mark.parametrize("method", ["packed", "corners"])
 def test_matches_numpy_reference(method):
     x, y, t, p = _events(3000, seed=1)
@@ -180,6 +181,7 @@ def test_numba_matches_xla_and_numpy(standardize):
         voxel_grid(x, y, t, p, backend="gpu", **kw)
 
 
+@pytest.mark.quick
 def test_numba_float64_and_large_window():
     """float64 grids (x64 inputs) and a window large enough to split over threads."""
     _have_numba()
@@ -220,6 +222,7 @@ def test_numba_degenerate_windows():
         np.testing.assert_array_equal(b != 0, a != 0)
 
 
+@pytest.mark.quick
 def test_numba_errors_are_exceptions(monkeypatch):
     """Bad inputs raise ValueError naming the problem; memory that cannot be had raises MemoryError."""
     _have_numba()
@@ -273,6 +276,7 @@ def test_backend_selection_under_jit():
     np.testing.assert_allclose(np.asarray(vb[1]), host, atol=2e-6, rtol=0)
 
 
+@pytest.mark.quick
 def test_without_numba(monkeypatch):
     """Without numba everything works through the XLA formulation; backend="numba" says what is missing."""
     from ematch_jax.data import voxel_numba
@@ -293,6 +297,7 @@ def test_without_numba(monkeypatch):
         voxel_grid(x, y, t, p, backend="numba", **kw)
 
 
+@pytest.mark.quick
 def test_numba_concurrent_calls():
     """Threads voxelising at once (the loader's workers), some splitting their window over threads."""
     import threading
@@ -320,6 +325,7 @@ def test_numba_concurrent_calls():
     assert not bad
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("backend", ["xla", "auto"])
 def test_gradients(backend):
     """Derivatives come from the XLA formulation ("auto" traces under grad / jvp)."""
@@ -346,6 +352,7 @@ def test_gradients(backend):
         assert np.count_nonzero(np.asarray(g)) > 0
 
 
+@pytest.mark.quick
 def test_subsample_and_shorten():
     x, y, t, p = _events(100, seed=5)
     arr = np.stack([x, y, t.astype(np.float64), p], axis=1)

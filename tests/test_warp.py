@@ -30,6 +30,7 @@ def grid_sample_loops(img, coords):
     return out
 
 
+@pytest.mark.quick
 def test_coords_grid():
     g = coords_grid(2, 3, 4, dtype=jnp.float32)
     chex.assert_shape(g, (2, 3, 4, 2))
@@ -57,6 +58,7 @@ def test_bilinear_sample_matches_grid_sample_loops():
         np.testing.assert_array_equal(out[0, 0, 4], 0.0)
 
 
+@pytest.mark.quick
 def test_bilinear_sample_float32_and_errors():
     img = jnp.ones((1, 3, 3, 2), jnp.float32)
     out = jax.jit(bilinear_sample)(img, jnp.full((1, 2, 2, 2), 1.25, jnp.float32))
@@ -96,6 +98,7 @@ def test_bilinear_sample_gradients():
         check_grads(jax.jit(warp), (img, disp), order=1, modes=("fwd", "rev"))
 
 
+@pytest.mark.quick
 def test_bfloat16_image_keeps_float32_coordinates():
     # bfloat16 cannot represent 150.5 (it would round to 150): the coordinates must stay float32
     img = jnp.zeros((1, 2, 160, 1), jnp.bfloat16).at[:, :, 151].set(1.0)

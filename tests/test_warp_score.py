@@ -58,6 +58,7 @@ def _spearman(a, b) -> float:
     return float(np.corrcoef(ranks(a), ranks(b))[0, 1])
 
 
+@pytest.mark.quick
 def test_translating_pattern_true_flow_sharpens():
     events, flow, points, t_ref = _translating_pattern()
     kw = dict(t_ref_us=t_ref, flow_dt_us=DT)
@@ -83,6 +84,7 @@ def test_translating_pattern_true_flow_sharpens():
     assert flow_warp_score(exact, flow, **kw) > true  # sharper still than the quantised events
 
 
+@pytest.mark.quick
 def test_frame_edges_and_undefined_scores():
     events, flow, _, t_ref = _translating_pattern()
     kw = dict(t_ref_us=t_ref, flow_dt_us=DT)
@@ -145,6 +147,7 @@ def _rotate(f, deg):
     return np.stack([c * f[..., 0] - s * f[..., 1], s * f[..., 0] + c * f[..., 1]], -1)
 
 
+@pytest.mark.quick
 def test_score_falls_as_epe_rises(synth_flow):
     """Perturbations of the ground truth of growing size: scale, rotation, a constant offset, per-pixel noise,
     and zero flow. Over the perturbations, the mean score (over windows) must fall as the mean EPE rises."""
@@ -178,6 +181,7 @@ def test_score_falls_as_epe_rises(synth_flow):
     assert np.all(score[1] == 1.0)
 
 
+@pytest.mark.quick
 def test_eval_reports_warp_score(synth_flow, tmp_path, monkeypatch, capsys):
     """``eval`` writes the score beside EPE; ``evaluate(warp_score=True)`` gives each frame its own score."""
     from ematch_jax.cli import main

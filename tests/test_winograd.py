@@ -97,6 +97,7 @@ def test_conv3x3_values_and_gradients_as_accurate_as_direct(shape, forward, weig
         assert err_ours <= 3 * err_direct + 1e-6, (name, err_ours, err_direct)
 
 
+@pytest.mark.quick
 def test_bad_input_names_the_problem(isa):
     with pytest.raises(ValueError, match="winograd.py.*H and W even"):
         winograd.input_transform(jnp.zeros((1, 5, 4, 3), jnp.float32), isa=isa)

@@ -129,6 +129,7 @@ def test_a_second_training_in_a_locked_workdir_fails_at_once_and_writes_nothing(
         os.close(fd)
 
 
+@pytest.mark.quick
 def test_the_lock_is_released_when_the_training_fails(tiny_run, tmp_path):
     import fcntl
 
@@ -155,6 +156,7 @@ def test_the_lock_is_released_when_the_training_fails(tiny_run, tmp_path):
 
 
 # --------------------------------------------------- item 10: no "Event loop is closed" noise
+@pytest.mark.quick
 def test_orbax_loops_wait_for_reads_still_in_flight_when_a_restore_fails():
     """A restore that fails on one array returns while the reads of the others are still running on
     TensorStore's threads; their completions must not land on a closed event loop (each would print
@@ -207,6 +209,7 @@ def _damage_params(model_dir: Path) -> None:
         os.truncate(p, p.stat().st_size // 2)
 
 
+@pytest.mark.slow
 def test_train_init_from_a_damaged_model_directory_is_one_clean_error(tiny_model_dir, tmp_path):
     damaged = tmp_path / "damaged"
     shutil.copytree(tiny_model_dir, damaged)
@@ -247,6 +250,7 @@ def _damage_step(step_dir: Path) -> None:
         os.truncate(p, 0)
 
 
+@pytest.mark.quick
 def test_resume_falls_back_to_the_newest_intact_checkpoint(tmp_path, capsys):
     from ematch_jax.train.checkpointing import TrainCheckpoints
 
@@ -271,6 +275,7 @@ def test_resume_falls_back_to_the_newest_intact_checkpoint(tmp_path, capsys):
         ck.close()
 
 
+@pytest.mark.quick
 def test_every_checkpoint_damaged_or_settings_changed_raise_the_right_advice(tmp_path):
     from ematch_jax.train.checkpointing import TrainCheckpoints
 
@@ -296,6 +301,7 @@ def test_every_checkpoint_damaged_or_settings_changed_raise_the_right_advice(tmp
         ck.close()
 
 
+@pytest.mark.quick
 def test_leftover_export_folders_are_cleaned_up(tmp_path):
     from ematch_jax.io.model_dir import clean_partial_saves
 
@@ -331,6 +337,7 @@ class _Seqs:
         return self.names[i]
 
 
+@pytest.mark.quick
 def test_validation_subset_is_spread_over_the_sequences():
     from ematch_jax.train.trainer import validation_indices
 
@@ -356,6 +363,7 @@ def test_validation_subset_is_spread_over_the_sequences():
     assert validation_indices(list(range(10)), 5) == [1, 3, 5, 7, 9]
 
 
+@pytest.mark.quick
 def test_validation_row_records_how_many_samples_it_scored(trained):
     from ematch_jax.train.logging import read_metrics
 

@@ -15,7 +15,7 @@ Every step is one of the CLI's own commands, run in-process; rerunning the demo 
 folder resumes: existing data and cache are kept and a finished training run is not repeated.
 
 Training settings on top of the ``tiny`` recipe (:data:`TRAIN_SETTINGS`; ``--set`` overrides them):
-crops of the sensor's full width, batch 2, lr 8e-4. The stereo head's global 1-D matcher takes a softmax
+crops of the sensor's full width, batch 2, lr 8e-4, 200 steps, no validation during training. The stereo head's global 1-D matcher takes a softmax
 over every column to the left of a pixel, so while its features are still weak its estimate depends on
 the image width: a model trained on narrower crops overestimates disparity on the whole frames it is
 evaluated on. Full-width crops of batch 2 cost the same pixels per step as the recipe's 96x128 crops of
@@ -32,9 +32,12 @@ import time
 
 HELP = "synthesise data, train the tiny unified model, evaluate, draw pictures"
 
-#: the demo's training settings on top of the ``tiny`` recipe (``{crop}``: see :func:`train_crop`)
-TRAIN_SETTINGS = ("crop={crop}", "batch_size=2", "lr=8e-4")
-DEFAULT_STEPS = 300
+#: the demo's training settings on top of the ``tiny`` recipe (``{crop}``: see :func:`train_crop`); no validation
+#: during training: step 4 evaluates the same held-out sequences once, at the end
+TRAIN_SETTINGS = ("crop={crop}", "batch_size=2", "lr=8e-4", "val_every=0")
+DEFAULT_STEPS = 200
+#: processes that simulate the synthetic sequences (the demo's and the held-out benchmark's) side by side
+WORKERS = 2
 
 
 def train_crop(height: int, width: int) -> str:
@@ -124,7 +127,7 @@ def run(args: argparse.Namespace) -> int:
     else:
         _cli(["synth", str(data), "--sequences", str(args.sequences), "--test-sequences", "1", "--seed", str(args.seed),
               "--height", str(args.height), "--width", str(args.width), "--duration-s", str(args.duration_s), "--force",
-              *quiet])
+              "--workers", str(WORKERS), *quiet])
 
     clock.step("2/6 voxel cache")
     _cli(["cache-voxels", "--data", str(data), "--task", "both", "--split", "all", "--out", str(cache), *quiet])
@@ -187,7 +190,7 @@ def heldout_comparison(root, model_dir, *, ops: str = "auto", progress: bool = F
     from ematch_jax.eval.heldout import build_heldout, evaluate_heldout
     from ematch_jax.io.model_dir import builtin_models
 
-    build_heldout(root, progress=progress)
+    build_heldout(root, workers=WORKERS, progress=progress)
     models = {"demo model": str(model_dir)}
     if SHIPPED.split(":", 1)[1] in builtin_models():
         models[SHIPPED] = SHIPPED
