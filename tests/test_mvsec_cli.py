@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import zipfile
 
 import numpy as np
 import pytest
@@ -19,7 +20,9 @@ def mvsec_root(tmp_path_factory):
     d = out / "data_hdf5"
     for part in ("data", "gt"):
         (d / f"outdoor_day2_{part}.hdf5").symlink_to(d / f"indoor_flying1_{part}.hdf5")
-    (d / "outdoor_day_calib.zip").symlink_to(d / "indoor_flying_calib.zip")
+    with zipfile.ZipFile(d / "indoor_flying_calib.zip") as src, zipfile.ZipFile(d / "outdoor_day_calib.zip", "w") as dst:
+        for name in src.namelist():  # the same maps under the outdoor environment's names
+            dst.writestr(name.replace("indoor_flying", "outdoor_day"), src.read(name))
     ranges = json.loads((out / "ematch_mvsec_ranges.json").read_text())
     ranges["outdoor_day2"] = ranges["indoor_flying1"]
     (out / "ematch_mvsec_ranges.json").write_text(json.dumps(ranges))

@@ -367,7 +367,8 @@ class MVSECRecording:
 
     def rectification_map(self, camera: str) -> np.ndarray:
         st = self.calib_path.stat()  # a replaced zip is read again
-        key = f"{self.calib_path.resolve()} {st.st_size} {st.st_mtime_ns}"
+        # the path as named (its environment names the maps inside) and the file's identity (a replaced zip)
+        key = f"{self.calib_path} {self.calib_path.resolve()} {st.st_size} {st.st_mtime_ns}"
         with self._maps_lock:
             if key not in self._maps_cache:
                 self._maps_cache[key] = read_rectification_maps(self.calib_path)
