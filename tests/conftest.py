@@ -147,26 +147,25 @@ def fixtures_root() -> Path:
     return Path(env) if env else REPO.parent / "shared" / "fixtures"
 
 
-def official_fixture(name: str) -> Path:
-    """Path of ``official/<name>``; skips (or fails under ``CI=true``) when it is absent."""
-    path = fixtures_root() / "official" / name
+def _fixture(folder: str, name: str, label: str) -> Path:
+    """Path of ``<fixtures>/<folder>/<name>``; skips (or fails under ``CI=true``) when it is absent."""
+    path = fixtures_root() / folder / name
     if not path.exists():
-        msg = f"official fixture {path} not found (set EMATCH_FIXTURES to the fixtures folder)"
+        msg = f"{label} {path} not found (set EMATCH_FIXTURES to the fixtures folder)"
         if os.environ.get("CI", "").lower() == "true":
             pytest.fail(msg)
         pytest.skip(msg)
     return path
+
+
+def official_fixture(name: str) -> Path:
+    """Path of ``official/<name>`` (the release's checkpoint and outputs), as :func:`_fixture`."""
+    return _fixture("official", name, "official fixture")
 
 
 def mvsec_fixture(name: str) -> Path:
-    """Path of ``mvsec/<name>`` (the MVSEC-format fixture); skips (or fails under ``CI=true``) when it is absent."""
-    path = fixtures_root() / "mvsec" / name
-    if not path.exists():
-        msg = f"MVSEC fixture {path} not found (set EMATCH_FIXTURES to the fixtures folder)"
-        if os.environ.get("CI", "").lower() == "true":
-            pytest.fail(msg)
-        pytest.skip(msg)
-    return path
+    """Path of ``mvsec/<name>`` (the MVSEC-format fixture), as :func:`_fixture`."""
+    return _fixture("mvsec", name, "MVSEC fixture")
 
 
 @pytest.fixture(scope="session")
