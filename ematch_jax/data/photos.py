@@ -52,7 +52,7 @@ def photo_texture(rng: np.random.Generator, h: int, w: int, names: tuple[str, ..
     """Texture ``(h, w)`` float32 in [0.03, 1]: a random crop of a random photo of ``names``, randomly
     flipped, scaled 0.6-1.6x (bilinear) and contrast-normalised; several crops are tiled when the
     texture is larger than the photo."""
-    from ematch_jax.data.synth_scene import pad_texture, sample_texture
+    from ematch_jax.data.texture import pad_texture, sample_texture
 
     src = photo(str(rng.choice(names)))
     if rng.random() < 0.5:
