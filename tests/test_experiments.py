@@ -395,13 +395,39 @@ def test_memory_table_on_the_performance_page():
     assert lines[2] == "| train step 288x384, flow, batch 1 | 7.13 GB (5.31) | 3.58 GB (1.54) |"
     assert lines[3] == "| inference 480x640, flow, batch 1 | 2.50 GB (1.00) | - |"
     assert memory.table([{"error": "boom"}]) == []
+    # the release measured in the same run: the last column, and each of our cells its ratio to it
+    release = {"mode": "train", "crop": "288x384", "ops": "release", "remat": "-", "task": "flow", "batch": 1,
+               "peak_rss_gb": 7.16}
+    with_release = memory.table(rows + [release])
+    assert with_release[0].endswith("| release (PyTorch) |")
+    assert with_release[2] == "| train step 288x384, flow, batch 1 | 7.13 GB (5.31); 1.00x | 3.58 GB (1.54); 0.50x | 7.16 GB |"
+    assert with_release[3] == "| inference 480x640, flow, batch 1 | 2.50 GB (1.00) | - | not measured |"
     args = ["--mode", "train", "--crop", "64x64", "--ops", "xla", "--remat", "auto", "--task", "flow", "--preset",
-            "tiny", "--batch", "1", "--malloc", "kept"]
+            "tiny", "--batch", "1", "--isa", "avx2", "--malloc", "kept"]
     parsed = memory.variants(type("A", (), dict(train="64x64", infer="none", ops="xla", remat="auto", malloc="kept",
-                                                task="flow", preset="tiny", batch=1)))
+                                                task="flow", preset="tiny", batch=1, isa="avx2")))
     assert parsed == [args]
     doc = {"machine": {"cpu": "x", "cores": 2, "jax": "0", "jaxlib": "0", "backend": "cpu", "date": "d"},
            "release": None, "command": "c", "rounds": 1, "sizes": {"preset": "tiny", "voxel_calls": 1}, "rows": {},
            "memory": {"rows": rows, "command": "python experiments/benchmarks.py memory"}}
     md = performance.page(doc)
     assert "## Memory" in md and lines[2] in md and "`python experiments/benchmarks.py memory`" in md
+
+
+@pytest.mark.quick
+def test_performance_page_remat_column_times_the_train_rows_only():
+    """``performance --remat auto``: a third column, ``cpu_ops()`` with ``model.remat=auto``, filled on the train
+    rows and '-' on inference; the machine table says when ``--isa`` picked a set below the CPU's best."""
+    from bench import performance
+
+    t = {"median_s": 2.0, "min_s": 1.5, "max_s": 2.5}
+    doc = {"machine": {"cpu": "x", "cores": 2, "jax": "0", "jaxlib": "0", "backend": "cpu", "date": "d",
+                       "instruction_set": "avx2", "cpu_best_instruction_set": "avx512f"},
+           "release": None, "command": "c", "rounds": 1, "sizes": {"preset": "paper", "voxel_calls": 1},
+           "variants": ["cpu_ops", "xla", "cpu_ops_remat"],
+           "rows": {"infer_flow": {"label": "inference", "cpu_ops": t, "xla": t, "cpu_ops_remat": None},
+                    "train_flow": {"label": "train step", "cpu_ops": t, "xla": t, "cpu_ops_remat": t}}}
+    md = performance.page(doc)
+    assert "| inference | 2.00 s (1.50-2.50) | 2.00 s (1.50-2.50) | - |" in md
+    assert "| train step | 2.00 s (1.50-2.50) | 2.00 s (1.50-2.50) | 2.00 s (1.50-2.50) |" in md
+    assert "`model.remat=auto`" in md and "avx2 (`--isa avx2`; this CPU also runs avx512f)" in md

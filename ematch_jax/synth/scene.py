@@ -249,7 +249,8 @@ class Scene:
         y1 = np.where(ok, y1, y)
         ok &= (x1 >= 0) & (x1 <= rig.width - 1) & (y1 >= 0) & (y1 <= rig.height - 1)
         hit1 = self.raycast(x1, y1, np.array([t_to]))
-        ok &= (hit1["sid"][0] == sid) & (np.abs(hit1["depth"][0] - z) <= 1e-4 * np.abs(z) + 1e-6)
+        with np.errstate(invalid="ignore"):  # inf - inf where neither ray hits anything (not ok already)
+            ok &= (hit1["sid"][0] == sid) & (np.abs(hit1["depth"][0] - z) <= 1e-4 * np.abs(z) + 1e-6)
         flow = np.stack([x1 - x, y1 - y], axis=-1)
         return np.where(ok[:, None], flow, 0.0), ok
 

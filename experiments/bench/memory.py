@@ -3,6 +3,8 @@
     python experiments/benchmarks.py memory                          # the performance page's rows (slow)
     python experiments/benchmarks.py memory --train 288x384 --infer none --ops cpu --remat false,auto
     python experiments/benchmarks.py memory --quick                  # smoke test: tiny model at 64x64
+    python experiments/benchmarks.py memory --release-src /tmp/EMatch --release-python /tmp/rel/bin/python \
+        --isa avx2                          # the release's peak beside ours; the AVX2 kernels on any x86 host
 
 Per variant (mode, crop, ops, ``model.remat``, malloc) a child process reports its resident set at each
 stage: after the imports, after building the state (inference), after compiling (the train step: state and
@@ -12,7 +14,8 @@ temporary and generated-code bytes). So the peak splits into compilation (the hi
 before the first call), parameters + optimiser state (arguments), saved activations and temporaries
 (``temp``). No timing: the numbers are not disturbed by other processes on the machine.
 
-``--malloc system`` runs the child with glibc's own malloc settings (``EMATCH_JAX_HOST_MALLOC=system``)
+``--release-src`` adds the authors' release (``bench/release.py``: its train step or inference, one mode and crop
+per fresh process) as the last column, and each of our cells gains its ratio to it. ``--malloc system`` runs the child with glibc's own malloc settings (``EMATCH_JAX_HOST_MALLOC=system``)
 instead of :func:`ematch_jax.kernels.host_memory.keep_freed_memory`, which keeps the heap's peak.
 """
 from __future__ import annotations
@@ -62,12 +65,15 @@ def child(args) -> dict:
     from ematch_jax.kernels import resolve_ops
     from ematch_jax.kernels.host_memory import keep_freed_memory
 
-    ops = resolve_ops(args.ops)
+    from ematch_jax.kernels.options import CpuOptions
+
+    ops = resolve_ops(args.ops, CpuOptions(isa=args.isa))
     h, w = (int(x) for x in args.crop.split("x"))
     overrides = {"remat": _remat_value(args.remat)}
     _stage(stages, "imports")
     out = {"mode": args.mode, "crop": args.crop, "batch": args.batch, "ops": args.ops, "remat": args.remat,
-           "task": args.task, "preset": args.preset, "malloc_kept": keep_freed_memory()}
+           "task": args.task, "preset": args.preset, "malloc_kept": keep_freed_memory(),
+           "isa": _isa(ops)}
     if args.mode == "train":
         from bench.train import prepare_step
 
@@ -110,6 +116,33 @@ def child(args) -> dict:
     return out
 
 
+def _isa(ops) -> str | None:
+    """The instruction set the native kernels of ``ops`` run with (None: XLA's own programs)."""
+    for field in ("conv", "attention", "correlation"):
+        options = getattr(getattr(ops, field, None), "options", None)
+        if options is not None:
+            return getattr(options, "isa", None)
+    return None
+
+
+def release_row(python: str, src: str, mode: str, crop: str, task: str, batch: int) -> dict:
+    """The authors' release (``bench/release.py`` in its own python) for one mode, crop and task, in a fresh
+    process: a row of the table with its peak resident set (``ops="release"``)."""
+    from bench.release import environment
+
+    h, w = crop.split("x")
+    cmd = [python, str(Path(__file__).resolve().parent / "release.py"), "--release-src", src, "--mode", mode,
+           "--tasks", task, "--height", h, "--width", w, "--batch", str(batch), "--repeats", "1", "--warmup", "1"]
+    p = subprocess.run(cmd, capture_output=True, text=True, env=environment(src))
+    row = {"mode": mode, "crop": crop, "batch": batch, "ops": "release", "remat": "-", "task": task,
+           "malloc_kept": True}
+    if p.returncode != 0:
+        return {**row, "error": (p.stderr.strip().splitlines() or ["exit %d" % p.returncode])[-1]}
+    doc = json.loads(p.stdout)
+    return {**row, "peak_rss_gb": doc["peak_rss_gb"], "torch_version": doc.get("torch_version"),
+            "seconds": doc[mode][task]["median_s"]}
+
+
 def _remat_value(text: str):
     low = text.strip().lower()
     return {"true": True, "false": False}.get(low, low)
@@ -140,7 +173,7 @@ def variants(args) -> list[list[str]]:
                     for malloc in args.malloc.split(","):
                         out.append(["--mode", mode, "--crop", crop, "--ops", ops, "--remat", remat,
                                     "--task", args.task, "--preset", args.preset, "--batch", str(args.batch),
-                                    "--malloc", malloc])
+                                    "--isa", args.isa, "--malloc", malloc])
     return out
 
 
@@ -154,6 +187,12 @@ def main(argv=None) -> int:
     ap.add_argument("--task", default="flow", choices=("flow", "disparity"))
     ap.add_argument("--preset", default="paper")
     ap.add_argument("--batch", type=int, default=1)
+    ap.add_argument("--isa", default="auto", choices=("auto", "avx2", "avx512f"),
+                    help="instruction set of the native kernels (CpuOptions.isa; avx2 runs anywhere they run)")
+    ap.add_argument("--release-src", metavar="DIR", help="checkout of BIT-Vision/EMatch: also the release's peak, "
+                    "one fresh process per (mode, crop), the paper model's crops only")
+    ap.add_argument("--release-python", metavar="PY", default=sys.executable,
+                    help="python with torch for bench/release.py (default: this one)")
     ap.add_argument("--quick", action="store_true", help="smoke test: tiny model, 64x64, XLA's ops")
     ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--mode", default="train", help=argparse.SUPPRESS)
@@ -169,15 +208,21 @@ def main(argv=None) -> int:
         row = _run_child(v, v[-1])
         rows.append(row)
         print(json.dumps(row), file=sys.stderr, flush=True)  # progress: each row as it comes
+    if args.release_src and args.preset != "paper":
+        print(f"--release-src: the release is the paper model; not measured beside --preset {args.preset}",
+              file=sys.stderr)
+    elif args.release_src:
+        for mode, crops in (("train", args.train), ("infer", args.infer)):
+            for crop in (c for c in crops.split(",") if c and c != "none"):
+                row = release_row(args.release_python, args.release_src, mode, crop, args.task, args.batch)
+                rows.append(row)
+                print(json.dumps(row), file=sys.stderr, flush=True)
     import shlex
 
     command = "python experiments/benchmarks.py memory " + shlex.join(sys.argv[1:] if argv is None else argv)
     print(json.dumps({"benchmark": "memory", "command": command.strip(), "rows": rows}, indent=2))
     return 0
 
-
-if __name__ == "__main__":
-    raise SystemExit(main())
 
 
 def _row_key(r: dict) -> tuple:
@@ -186,27 +231,40 @@ def _row_key(r: dict) -> tuple:
 
 def table(rows: list[dict]) -> list[str]:
     """Markdown lines of the performance page's memory table: one line per (mode, crop), one column per
-    (ops, remat) measured: peak resident set, and XLA's temporary bytes in brackets."""
+    (ops, remat) measured: peak resident set, XLA's temporary bytes in brackets and, where the release was
+    measured (``ops="release"``, the last column), the ratio to its peak."""
     ok = [r for r in rows if "error" not in r]
     if not ok:
         return []
     cols = sorted({(r["ops"], r["remat"], r.get("malloc_kept", True)) for r in ok},
-                  key=lambda c: (c[0] != "cpu", c[1] != "false", c[1], not c[2]))
+                  key=lambda c: (c[0] == "release", c[0] != "cpu", c[1] != "false", c[1], not c[2]))
     names = {"cpu": "`cpu_ops()`", "xla": "XLA `Ops()`", "auto": "`resolve_ops('auto')`"}
-    head = [f"{names.get(o, o)}, remat={m}" + ("" if kept else ", system malloc") for o, m, kept in cols]
-    lines = ["| peak resident memory (XLA temp) | " + " | ".join(head) + " |", "|---" * (len(cols) + 1) + "|"]
+    head = [("release (PyTorch)" if o == "release" else f"{names.get(o, o)}, remat={m}")
+            + ("" if kept else ", system malloc") for o, m, kept in cols]
+    lines = ["| peak resident memory (XLA temp; / release) | " + " | ".join(head) + " |",
+             "|---" * (len(cols) + 1) + "|"]
     for key in dict.fromkeys(_row_key(r) for r in ok):
         mode, crop = key
+        release = next((r["peak_rss_gb"] for r in ok if _row_key(r) == key and r["ops"] == "release"), None)
         cells = []
         for o, m, kept in cols:
             hit = [r for r in ok if _row_key(r) == key and (r["ops"], r["remat"], r.get("malloc_kept", True)) == (o, m, kept)]
-            if mode == "infer" and m != "false" and not hit:
+            if mode == "infer" and m not in ("false", "-") and not hit:
                 cells.append("-")  # remat acts on gradients only
             elif not hit:
                 cells.append("not measured")
             else:
                 temp = (hit[0].get("memory_analysis") or {}).get("temp_gb")
-                cells.append(f"{hit[0]['peak_rss_gb']:.2f} GB" + (f" ({temp:.2f})" if temp is not None else ""))
+                cell = f"{hit[0]['peak_rss_gb']:.2f} GB" + (f" ({temp:.2f})" if temp is not None else "")
+                if release and o != "release":
+                    cell += f"; {hit[0]['peak_rss_gb'] / release:.2f}x"
+                cells.append(cell)
+        ours = next((r for r in ok if _row_key(r) == key and r["ops"] != "release"), ok[0])
         what = "train step" if mode == "train" else "inference"
-        lines.append(f"| {what} {crop}, {ok[0].get('task', 'flow')}, batch {ok[0].get('batch', 1)} | " + " | ".join(cells) + " |")
+        lines.append(f"| {what} {crop}, {ours.get('task', 'flow')}, batch {ours.get('batch', 1)} | "
+                     + " | ".join(cells) + " |")
     return lines
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

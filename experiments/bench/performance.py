@@ -36,8 +36,11 @@ EXP = Path(__file__).resolve().parents[1]  # experiments/
 
 from bench import common  # noqa: F401  (keeps freed host memory before JAX's first computation)
 
-VARIANTS = ("cpu_ops", "xla")
-COLUMNS = {"cpu_ops": "ematch-jax `cpu_ops()`", "xla": "ematch-jax XLA `Ops()`", "release": "release (PyTorch)"}
+VARIANTS = ("cpu_ops", "xla", "cpu_ops_remat")
+COLUMNS = {"cpu_ops": "ematch-jax `cpu_ops()`", "xla": "ematch-jax XLA `Ops()`",
+           "cpu_ops_remat": "ematch-jax `cpu_ops()`, `model.remat=auto`", "release": "release (PyTorch)"}
+#: the rows each variant measures (``cpu_ops_remat``, with ``--remat auto``: rematerialisation acts on the train step)
+VARIANT_ROWS = {"cpu_ops_remat": ("train_flow", "train_disparity")}
 ROWS = ("voxels", "infer_flow", "infer_disparity", "train_flow", "train_disparity")
 
 
@@ -131,14 +134,15 @@ def inference_runner(cfg, params: dict, ops, task: str, height: int, width: int)
     return run
 
 
-def train_runner(preset: str, ops, task: str, height: int, width: int):
+def train_runner(preset: str, ops, task: str, height: int, width: int, overrides: dict | None = None):
     """One full train step (forward, backward, clipping, AdamW) of ``bench.train.prepare_step``'s model
-    built with ``ops``; the step donates its state, so each call keeps the new one."""
+    built with ``ops`` (and model-config ``overrides``, e.g. ``{"remat": "auto"}``); the step donates its state,
+    so each call keeps the new one."""
     import jax
 
     from bench.train import prepare_step
 
-    prep = prepare_step(task, preset, height, width, 1, {}, ops=ops)
+    prep = prepare_step(task, preset, height, width, 1, dict(overrides or {}), ops=ops)
     compiled, batch = prep["compiled"], prep["batch"]
     holder = {"state": prep["state"]}
 
@@ -201,6 +205,12 @@ def machine_info(cpu_ops_value, cpu_ops_error: str | None) -> dict:
     options = next((getattr(getattr(cpu_ops_value, f), "options", None) for f in ("attention", "conv", "correlation")
                     if cpu_ops_value is not None and hasattr(getattr(cpu_ops_value, f), "options")), None)
     info["instruction_set"] = getattr(options, "isa", None)
+    try:
+        from ematch_jax.kernels import native
+
+        info["cpu_best_instruction_set"] = native.instruction_set("auto")
+    except Exception:  # noqa: BLE001 - the page is written without it
+        info["cpu_best_instruction_set"] = None
     if cpu_ops_error:
         info["native_unavailable_reason"] = cpu_ops_error
     return info
@@ -227,8 +237,10 @@ def _cell(stats: dict | None) -> str:
 
 def page(doc: dict) -> str:
     m = doc["machine"]
-    cols = ["cpu_ops", "xla"] + (["release"] if doc["release"] else [])
+    cols = [v for v in VARIANTS if v in doc.get("variants", ("cpu_ops", "xla"))] + (["release"] if doc["release"] else [])
     isa = m.get("instruction_set") or f"none: XLA's programs run ({m.get('native_unavailable_reason')})"
+    if m.get("instruction_set") and m.get("cpu_best_instruction_set") not in (None, m["instruction_set"]):
+        isa += f" (`--isa {m['instruction_set']}`; this CPU also runs {m['cpu_best_instruction_set']})"
     lines = ["# Performance", "",
              "Written by `experiments/benchmarks.py`; do not edit by hand. The command that wrote it:", "",
              "```bash", doc["command"], "```", "",
@@ -249,21 +261,26 @@ def page(doc: dict) -> str:
               "|---" * (len(cols) + 1) + "|"]
     for key in (k for k in ROWS if k in doc["rows"]):
         row = doc["rows"][key]
-        cells = [_cell(row.get(c)) if not (key == "voxels" and c == "release") else "-" for c in cols]
+        cells = [_cell(row.get(c)) if key in VARIANT_ROWS.get(c, (key,)) and not (key == "voxels" and c == "release")
+                 else "-" for c in cols]
         lines.append(f"| {row['label']} | " + " | ".join(cells) + " |")
-    vox = doc["rows"].get("voxels") or {"backends": {"cpu_ops": "-", "xla": "-"}}
-    lines += ["",
-              f"Voxel grid: `host_voxel_grid(backend={vox['backends']['cpu_ops']!r})` on NumPy arrays (what "
+    vox = doc["rows"].get("voxels")
+    lines += [""]
+    if vox:
+        lines += [f"Voxel grid: `host_voxel_grid(backend={vox['backends']['cpu_ops']!r})` on NumPy arrays (what "
               "the dataset readers run on a CPU) in the `cpu_ops()` column, "
               f"`backend={vox['backends']['xla']!r}` jitted on device arrays in the XLA column; uniformly random "
-              f"padded events, median of {doc['sizes']['voxel_calls']} calls per round.",
-              "Inference: the last prediction, compiled by `Predictor`. Train step: forward, backward, "
+              f"padded events, median of {doc['sizes']['voxel_calls']} calls per round."]
+    lines += ["Inference: the last prediction, compiled by `Predictor`. Train step: forward, backward, "
               "gradient clipping and AdamW (`experiments/benchmarks.py train`'s step)."]
     if doc["release"]:
         lines.append("Release: `experiments/benchmarks.py release` (the released unified model, its own training "
                      "step and losses), one timed call per round after one untimed one, in its own python.")
     lines += ["", "The two ematch-jax columns are two models built side by side in one process, "
               "`EMatch(cfg, ops=cpu_ops())` and `EMatch(cfg, ops=Ops())`, run in alternating order each round."]
+    if "cpu_ops_remat" in cols:
+        lines[-1] += (" The `model.remat=auto` column is a third model, `cpu_ops()` with the policy `remat=auto` "
+                      "picks for the crop and batch, in the same rounds.")
     if doc.get("memory"):
         from bench import memory
 
@@ -274,13 +291,16 @@ def page(doc: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def memory_rows(source: str, quick: bool) -> dict:
+def memory_rows(source: str, quick: bool, isa: str = "auto", release: tuple[str, str] | None = None) -> dict:
     """``{"rows", "command"}`` of the memory table: ``benchmarks.py memory`` run now (``source='run'``, in a
-    subprocess; its children are fresh processes) or read from its saved JSON output."""
+    subprocess; its children are fresh processes; ``release``: ``(python, src)`` adds the release's column) or
+    read from its saved JSON output."""
     if source != "run":
         doc = json.loads(Path(source).read_text())
         return {"rows": doc["rows"], "command": doc.get("command", f"python experiments/benchmarks.py memory ({source})")}
-    argv = ["--quick"] if quick else []
+    argv = (["--quick"] if quick else []) + (["--isa", isa] if isa != "auto" else [])
+    if release and not quick:
+        argv += ["--release-python", release[0], "--release-src", release[1]]
     p = subprocess.run([sys.executable, str(EXP / "benchmarks.py"), "memory", *argv], capture_output=True, text=True)
     if p.returncode != 0:
         _log(f"benchmarks.py memory failed: {(p.stderr.strip().splitlines() or ['?'])[-1]}")
@@ -298,6 +318,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--release-src", metavar="DIR", help="checkout of BIT-Vision/EMatch: also time the release")
     ap.add_argument("--release-python", metavar="PY", default=sys.executable,
                     help="python with torch for bench/release.py (default: this one)")
+    ap.add_argument("--isa", default="auto", choices=("auto", "avx2", "avx512f"),
+                    help="instruction set of the native kernels (CpuOptions.isa): avx2 gives an AVX-512 host's AVX2 "
+                         "figures")
+    ap.add_argument("--remat", choices=("none", "auto"), default="none",
+                    help="auto: also the train step of cpu_ops() with model.remat=auto, in the same rounds")
     ap.add_argument("--rows", default=",".join(ROWS), help=f"comma-separated subset of {', '.join(ROWS)}")
     ap.add_argument("--memory", nargs="?", const="run", metavar="MEMORY.json",
                     help="add the memory table: 'benchmarks.py memory' run now (a fresh process per cell, after the "
@@ -314,6 +339,7 @@ def main(argv: list[str] | None = None) -> int:
     from bench.model import random_params
     from ematch_jax.data.voxel import voxel_backend
     from ematch_jax.kernels import cpu_ops
+    from ematch_jax.kernels.options import CpuOptions
     from ematch_jax.model import Ops, get_config
 
     on_cpu = jax.default_backend() == "cpu"
@@ -322,10 +348,13 @@ def main(argv: list[str] | None = None) -> int:
         cpu_error = f"JAX's backend is {jax.default_backend()}: the native kernels are CPU kernels"
     else:
         try:
-            ops["cpu_ops"] = cpu_ops()
+            ops["cpu_ops"] = cpu_ops(CpuOptions(isa=args.isa))
+            if args.remat == "auto":
+                ops["cpu_ops_remat"] = ops["cpu_ops"]
         except RuntimeError as e:  # no AVX-512F / AVX2 + FMA, no compiler, a failed build: XLA's column only
             cpu_error = str(e)
     variants = tuple(v for v in VARIANTS if v in ops)
+    overrides = {"cpu_ops_remat": {"remat": "auto"}}
     if cpu_error:
         _log(f"no cpu_ops column: {cpu_error}")
     backends = {"cpu_ops": voxel_backend(), "xla": "xla"}
@@ -341,28 +370,32 @@ def main(argv: list[str] | None = None) -> int:
         setup[f"{key}/{v}"] = round(time.perf_counter() - t0, 1)
         _log(f"{key} ({v}) compiled and warmed in {setup[f'{key}/{v}']:.1f} s")
 
+    def measures(v: str, key: str) -> bool:
+        return key in rows and key in VARIANT_ROWS.get(v, ROWS)
+
     for v in variants:
-        if "voxels" in rows:
+        if measures(v, "voxels"):
             prepare("voxels", v, lambda: voxel_runner(sz["events"], h, w, b, backends[v], sz["voxel_calls"]))
     cfg = get_config(sz["preset"])
     params = random_params(cfg)
     for task in ("flow", "disparity"):
         for v in variants:
-            if f"infer_{task}" in rows:
+            if measures(v, f"infer_{task}"):
                 prepare(f"infer_{task}", v, lambda: inference_runner(cfg, params, ops[v], task, *sz["infer"]))
-            if f"train_{task}" in rows:
-                prepare(f"train_{task}", v, lambda: train_runner(sz["preset"], ops[v], task, *sz["train"]))
+            if measures(v, f"train_{task}"):
+                prepare(f"train_{task}", v, lambda: train_runner(sz["preset"], ops[v], task, *sz["train"],
+                                                                 overrides.get(v)))
     setup_s = time.perf_counter() - t_setup
 
-    times = {key: {v: [] for v in variants} for key in rows}
+    times = {key: {v: [] for v in variants if measures(v, key)} for key in rows}
     release_times = {key: [] for key in rows if key != "voxels"}
     release_info = None
     for r in range(rounds):
         order = variants if r % 2 == 0 else tuple(reversed(variants))
         for key in rows:
-            for v in order:
+            for v in (v for v in order if measures(v, key)):
                 times[key][v].append(runners[key][v]())
-        msg = ", ".join(f"{key} " + "/".join(f"{times[key][v][-1]:.3g}" for v in variants) for key in rows)
+        msg = ", ".join(f"{key} " + "/".join(f"{t[-1]:.3g}" for t in times[key].values()) for key in rows)
         _log(f"round {r + 1}/{rounds} ({'/'.join(variants)} s): {msg}")
         if args.release_src:
             rel = release_round(args.release_python, args.release_src, sz)
@@ -378,6 +411,8 @@ def main(argv: list[str] | None = None) -> int:
         "command": "python experiments/benchmarks.py performance " + shlex.join(argv),
         "quick": args.quick,
         "rounds": rounds,
+        "variants": list(variants),
+        "isa": args.isa,
         "order": "each round runs every row once per variant, the variants' order alternating between rounds",
         "sizes": {k: list(v) if isinstance(v, tuple) else v for k, v in sz.items() if k != "rounds"},
         "machine": machine_info(ops.get("cpu_ops"), cpu_error),
@@ -398,7 +433,8 @@ def main(argv: list[str] | None = None) -> int:
     if "voxels" in doc["rows"]:
         doc["rows"]["voxels"]["backends"] = backends
     if args.memory:
-        doc["memory"] = memory_rows(args.memory, args.quick)
+        doc["memory"] = memory_rows(args.memory, args.quick, args.isa,
+                                    (args.release_python, args.release_src) if args.release_src else None)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(page(doc))
     doc["out"] = str(args.out)

@@ -21,7 +21,8 @@ Measures, for the released *unified* model (models/configs_model/ematch/unified.
          AdamW(lr 3e-4, torch default weight_decay 0.01) step. One shared optimizer, as released.
          (OneCycleLR is not stepped: negligible cost, and lr does not change the timing.)
   infer: model.eval(), torch.no_grad(), model(v0, v1[, task]) -> 1 prediction.
-Median seconds per call over --repeats after --warmup untimed calls. Prints one JSON object.
+Median seconds per call over --repeats after --warmup untimed calls, and the process's peak resident set
+(``peak_rss_gb``: ``benchmarks.py memory --release-src`` runs one mode and task per process). Prints one JSON object.
 
 Inputs are random: voxels (B,15,H,W) ~ N(0,1) for both views; flow GT (B,2,H,W) ~ N(0,5) with a
 float valid mask (B,H,W) (~80% ones); disparity GT (B,H,W) positive in [0.5, 60.5) with mask (B,H,W).
@@ -228,7 +229,18 @@ def main(argv=None):
             result[mode][task] = entry
             print("bench/release.py: %s %s %dx%d median %.3f s" % (mode, task, h, w, entry["median_s"]),
                   file=sys.stderr, flush=True)
+    result["peak_rss_gb"] = peak_rss_gb()
     print(json.dumps(result, indent=1))
+
+
+def peak_rss_gb() -> float | None:
+    """This process's peak resident set so far (``VmHWM``, GB); None where /proc is not there."""
+    try:
+        with open("/proc/self/status") as f:
+            kib = next(int(line.split()[1]) for line in f if line.startswith("VmHWM:"))
+    except (OSError, StopIteration):
+        return None
+    return round(kib * 1024 / 1e9, 3)
 
 
 if __name__ == "__main__":
