@@ -403,9 +403,9 @@ def test_memory_table_on_the_performance_page():
     assert with_release[2] == "| train step 288x384, flow, batch 1 | 7.13 GB (5.31); 1.00x | 3.58 GB (1.54); 0.50x | 7.16 GB |"
     assert with_release[3] == "| inference 480x640, flow, batch 1 | 2.50 GB (1.00) | - | not measured |"
     args = ["--mode", "train", "--crop", "64x64", "--ops", "xla", "--remat", "auto", "--task", "flow", "--preset",
-            "tiny", "--batch", "1", "--isa", "avx2", "--malloc", "kept"]
+            "tiny", "--batch", "1", "--isa", "avx2", "--calls", "8", "--malloc", "kept"]
     parsed = memory.variants(type("A", (), dict(train="64x64", infer="none", ops="xla", remat="auto", malloc="kept",
-                                                task="flow", preset="tiny", batch=1, isa="avx2")))
+                                                task="flow", preset="tiny", batch=1, isa="avx2", calls=8)))
     assert parsed == [args]
     doc = {"machine": {"cpu": "x", "cores": 2, "jax": "0", "jaxlib": "0", "backend": "cpu", "date": "d"},
            "release": None, "command": "c", "rounds": 1, "sizes": {"preset": "tiny", "voxel_calls": 1}, "rows": {},

@@ -8,7 +8,7 @@
 
 Per variant (mode, crop, ops, ``model.remat``, malloc) a child process reports its resident set at each
 stage: after the imports, after building the state (inference), after compiling (the train step: state and
-compilation together; ``state_gb`` is the state's own bytes), after the first and the second call, as the peak
+compilation together; ``state_gb`` is the state's own bytes), after each of ``--calls`` calls (8), as the peak
 so far (``VmHWM``) and the current set (``VmRSS``), with XLA's own accounting of the compiled program (``memory_analysis``: argument, output,
 temporary and generated-code bytes). So the peak splits into compilation (the high-water mark reached
 before the first call), parameters + optimiser state (arguments), saved activations and temporaries
@@ -85,7 +85,7 @@ def child(args) -> dict:
         out["parameters"] = int(sum(x.size for x in jax.tree.leaves(prep["params"])))
         out["state_gb"] = round(sum(x.nbytes for x in jax.tree.leaves(state)) / _GB, 3)
         out["memory_analysis"] = _memory(compiled)
-        for i in range(2):
+        for i in range(args.calls):
             state, m = compiled(state, b, None)
             jax.block_until_ready(m)
             _stage(stages, f"call_{i + 1}")
@@ -107,12 +107,15 @@ def child(args) -> dict:
         compiled = fn.lower(params, *v).compile()
         _stage(stages, "compiled")
         out["memory_analysis"] = _memory(compiled)
-        for i in range(2):
+        for i in range(args.calls):
             jax.block_until_ready(compiled(params, *v))
             _stage(stages, f"call_{i + 1}")
     out["device_peak_gb"] = (lambda b: None if b is None else round(b / _GB, 3))(common.device_peak_bytes())
     out["stages"] = stages
     out["peak_rss_gb"] = max(s["hwm_gb"] for s in stages.values())
+    out["calls"] = args.calls
+    # what the heap gained after the first call: fragmentation of a kept heap shows here, not in one or two calls
+    out["growth_after_first_call_gb"] = round(stages[f"call_{args.calls}"]["hwm_gb"] - stages["call_1"]["hwm_gb"], 3)
     return out
 
 
@@ -173,7 +176,7 @@ def variants(args) -> list[list[str]]:
                     for malloc in args.malloc.split(","):
                         out.append(["--mode", mode, "--crop", crop, "--ops", ops, "--remat", remat,
                                     "--task", args.task, "--preset", args.preset, "--batch", str(args.batch),
-                                    "--isa", args.isa, "--malloc", malloc])
+                                    "--isa", args.isa, "--calls", str(args.calls), "--malloc", malloc])
     return out
 
 
@@ -193,6 +196,8 @@ def main(argv=None) -> int:
                     "one fresh process per (mode, crop), the paper model's crops only")
     ap.add_argument("--release-python", metavar="PY", default=sys.executable,
                     help="python with torch for bench/release.py (default: this one)")
+    ap.add_argument("--calls", type=int, default=8, help="calls of the compiled step per variant (the peak is the "
+                    "highest of all: a kept heap can grow by fragmentation over several calls)")
     ap.add_argument("--quick", action="store_true", help="smoke test: tiny model, 64x64, XLA's ops")
     ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--mode", default="train", help=argparse.SUPPRESS)

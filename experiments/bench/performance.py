@@ -286,7 +286,7 @@ def page(doc: dict) -> str:
 
         lines += ["", "## Memory", "", *memory.table(doc["memory"]["rows"]), "",
                   "Peak resident set (`VmHWM`) of a fresh process per cell that builds, compiles and calls the step "
-                  "twice; in brackets XLA's temporary bytes of the compiled program (`memory_analysis`). Command: "
+                  "8 times (`--calls`); in brackets XLA's temporary bytes of the compiled program (`memory_analysis`). Command: "
                   f"`{doc['memory']['command']}`."]
     return "\n".join(lines) + "\n"
 
