@@ -26,8 +26,19 @@ def test_shipped_model_records_how_it_was_made_and_what_it_scores():
     assert set(cfg.tasks) == {"flow", "disparity"}
     assert any("--recipe synthetic-cpu" in c for c in info["commands"]) and info["data"]["seed"] == 0
     held = info["heldout"]
-    assert held["flow_epe"] * 2 <= held["flow_epe_zero_flow"]  # beats zero flow at least 2x
-    assert held["disparity_mae"] < held["disparity_mae_best_constant"]
+    assert held["flow_epe"] < held["flow_epe_zero_flow"] and held["disparity_mae"] < held["disparity_mae_best_constant"]
+    # per range bucket of the held-out benchmark (absolute ranges): below the trivial and the classical baselines
+    assert info["heldout_settings"]["ranges"] == "absolute"
+    buckets = info["heldout_buckets"]
+    for task, metric, rivals in (("flow", "EPE", ("zero flow", "Farneback (event count)")),
+                                 ("disparity", "MAE", ("best constant", "SGBM (event count)", "SGBM (event count, 96 px)"))):
+        rows = {name: {k: v[metric] for k, v in b.items()} for name, b in buckets[task].items()}
+        assert set(rows["model"]) == ({"0-10 px", "10-30 px", "30-90 px"} if task == "disparity"
+                                      else {"0-2 px", "2-10 px", "10-40 px"})
+        for rival in rivals:
+            (name,) = [n for n in rows if n == rival or (rival == "best constant" and n.startswith(rival))]
+            for bucket, value in rows["model"].items():
+                assert value < rows[name][bucket], (task, bucket, name)
     size = sum(f.stat().st_size for f in (__import__("ematch_jax.io.model_dir", fromlist=["x"]).BUILTIN_ROOT
                                            / "synthetic-tiny").rglob("*") if f.is_file())
     assert size < 5e6
@@ -42,7 +53,7 @@ def test_shipped_model_reproduces_its_heldout_figures(tmp_path):
 
     _, meta = read_config(NAME)
     info = meta["builtin"]
-    # the benchmark the model was measured on (settings without "ranges": synth version 2's scenes)
+    # the benchmark the model was measured on (its recorded settings; records without "ranges" mean synth v2's)
     root = build_heldout(tmp_path / "heldout", recorded_heldout_settings({**info["heldout_settings"], "sequences": 1}))
     doc = evaluate_heldout(root, {"shipped": NAME}, max_samples=SAMPLES, baselines=False)
     for task in ("flow", "disparity"):

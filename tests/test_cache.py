@@ -151,3 +151,52 @@ def test_unknown_sequence_is_an_error(root, tmp_path, capsys):
     assert main(["cache-voxels", "--data", str(root), "--task", "flow", "--split", "all", "--out", str(out),
                  "--sequences", "seq_t", "--bins", "5", "--no-progress"]) == 0  # a name in one split of several
     assert "3 samples written" in capsys.readouterr().out
+
+
+@pytest.mark.quick
+def test_cache_files_are_parsed_one_at_a_time(tmp_path, monkeypatch):
+    """The loader's prefetch threads read cache files at once; ``np.load`` parses their headers with ``ast``, which
+    CPython 3.11 cannot do in two threads at once (python/cpython#106905: a SystemError that stopped a training
+    run here): ``VoxelCache`` loads one file at a time, and every thread gets its arrays."""
+    import threading
+
+    import numpy as np
+
+    from ematch_jax.data import cache as cache_mod
+
+    paths = []
+    for i in range(8):
+        p = tmp_path / f"{i}.npy"
+        np.save(p, np.full((2, 4, 4, 3), i, np.float32))
+        paths.append(p)
+    real_load, inside, most = np.load, [0], [0]
+    guard = threading.Lock()
+
+    def watched_load(*a, **k):
+        with guard:
+            inside[0] += 1
+            most[0] = max(most[0], inside[0])
+        try:
+            threading.Event().wait(0.001)  # widen the window two unguarded loads would share
+            return real_load(*a, **k)
+        finally:
+            with guard:
+                inside[0] -= 1
+
+    monkeypatch.setattr(cache_mod.np, "load", watched_load)
+    got, errors = [], []
+
+    def work(k):
+        try:
+            for j in range(40):
+                got.append(float(cache_mod.VoxelCache._load(paths[(j + k) % 8])[0, 0, 0, 0]) == (j + k) % 8)
+        except Exception as e:  # noqa: BLE001 - collected and asserted below
+            errors.append(e)
+
+    threads = [threading.Thread(target=work, args=(k,)) for k in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not errors and len(got) == 160 and all(got)
+    assert most[0] == 1

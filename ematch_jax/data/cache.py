@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import json
 import shutil
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -49,6 +50,11 @@ __all__ = ["VoxelCache", "build_cache", "CACHE_FORMAT"]
 
 CACHE_FORMAT = 2  # 2: per-sequence source fingerprints
 _DTYPES = ("float32", "float16")
+
+#: ``np.load`` parses each file's header with ``ast.literal_eval``; CPython 3.11's AST construction keeps its
+#: recursion depth per interpreter, so the loader's prefetch threads parsing at once can fail with
+#: "SystemError: AST constructor recursion depth mismatch" (python/cpython#106905): one load at a time
+_NPY_LOAD_LOCK = threading.Lock()
 
 
 def _atomic_save(path: Path, arr: np.ndarray) -> None:
@@ -218,7 +224,8 @@ class VoxelCache:
     @staticmethod
     def _load(p: Path) -> np.ndarray:
         try:
-            return np.load(p, allow_pickle=False)
+            with _NPY_LOAD_LOCK:
+                return np.load(p, allow_pickle=False)
         except (OSError, ValueError, EOFError) as e:
             raise DataError(f"{p}: corrupt cache file ({e}); delete it and run cache-voxels again") from None
 
