@@ -19,11 +19,9 @@ Every step is one of the CLI's own commands, run in-process and recorded in the 
 
 Rerunning with the same ``--out`` resumes (data and cache kept, training resumed from its last checkpoint, every
 ``ckpt_every`` = 100 steps, or skipped when done), so the run may be stopped and restarted at will. With the same
-commands, the same ops and the same kind of CPU the parameters come out bit for bit the same. Budget: the first
-shipped model's run on a shared 2-core CPU took 22 min of data (``--workers 2``), 2 of cache, 93 of training
-(``--recipe synthetic-cpu``: 1800 steps of the tiny model, 128x320 crops, batch 2) and 2 of benchmark, 2.0 h in
-all (its config's ``builtin.seconds``); this run's data has slow scenes (cheaper to simulate) and the benchmark
-OpenCV rows. ``--steps N`` trains longer or shorter; ``--set KEY=VALUE`` (repeatable) passes a training override,
+commands, the same ops and the same kind of CPU the parameters come out bit for bit the same. Its budget is
+2 hours on 2 cores; the shipped model's ``config.json`` records the seconds of each step (``builtin.seconds``).
+``--steps N`` trains longer or shorter; ``--set KEY=VALUE`` (repeatable) passes a training override,
 e.g. ``--set model.<field>=...`` for a slightly larger configuration (the package data must stay under 5 MB;
 ``install`` says the size).
 """

@@ -9,7 +9,7 @@ Presets (:data:`RECIPES`, :func:`get_recipe`):
   start it from stage 1 with ``--init-from`` (a model directory, e.g. ``WORKDIR/export/last``).
 - ``tiny``: the tiny model on small crops; learns visibly within minutes on a 2-core CPU on
   synthetic data (OneCycle over exactly ``steps``).
-- ``synthetic-cpu``: the tiny model trained for about an hour and a half on a 2-core CPU on DSEC-like
+- ``synthetic-cpu``: the tiny model, trained within two hours on a 2-core CPU on DSEC-like
   synthetic data (``ematch-jax synth``'s defaults at 240x320); full-width crops, so the stereo head's
   global 1-D matcher sees the whole rows it is evaluated on. ``experiments/train_builtin.py`` runs it
   end to end; its result is the package's ``builtin:synthetic-tiny``.
