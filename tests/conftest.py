@@ -70,8 +70,9 @@ def pytest_unconfigure(config):
 # ------------------------------------------------------------------------------------------------------------
 # tiers: every test over SLOW_S seconds is marked slow, checked on the run's own durations
 # ------------------------------------------------------------------------------------------------------------
-#: test modules whose module-scoped fixtures are expensive (a training run): their tests stay on one xdist worker
-ONE_WORKER_MODULES = ("tests/test_multihost.py",)
+#: test modules whose module-scoped fixtures are expensive (a training run; the plain gradients every remat policy
+#: is compared with): their tests stay on one xdist worker, so the fixture is computed once
+ONE_WORKER_MODULES = ("tests/test_multihost.py", "tests/test_remat.py")
 
 
 @pytest.hookimpl(tryfirst=True)
