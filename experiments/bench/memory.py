@@ -246,7 +246,8 @@ def table(rows: list[dict]) -> list[str]:
     names = {"cpu": "`cpu_ops()`", "xla": "XLA `Ops()`", "auto": "`resolve_ops('auto')`"}
     head = [("release (PyTorch)" if o == "release" else f"{names.get(o, o)}, remat={m}")
             + ("" if kept else ", system malloc") for o, m, kept in cols]
-    lines = ["| peak resident memory (XLA temp; / release) | " + " | ".join(head) + " |",
+    has_release = any(o == "release" for o, _, _ in cols)
+    lines = [f"| peak resident memory (XLA temp{'; / release' if has_release else ''}) | " + " | ".join(head) + " |",
              "|---" * (len(cols) + 1) + "|"]
     for key in dict.fromkeys(_row_key(r) for r in ok):
         mode, crop = key
