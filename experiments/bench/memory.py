@@ -15,7 +15,8 @@ before the first call), parameters + optimiser state (arguments), saved activati
 (``temp``). No timing: the numbers are not disturbed by other processes on the machine.
 
 ``--release-src`` adds the authors' release (``bench/release.py``: its train step or inference, one mode and crop
-per fresh process) as the last column, and each of our cells gains its ratio to it. ``--malloc system`` runs the child with glibc's own malloc settings (``EMATCH_JAX_HOST_MALLOC=system``)
+per fresh process) as the last column, and each of our cells gains its ratio to it. ``--malloc system`` runs
+the child with glibc's own malloc settings (``EMATCH_JAX_HOST_MALLOC=system``)
 instead of :func:`ematch_jax.kernels.host_memory.keep_freed_memory`, which keeps the heap's peak.
 """
 from __future__ import annotations
