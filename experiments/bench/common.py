@@ -15,6 +15,15 @@ import jax
 import numpy as np
 
 
+def native_isa(ops) -> str | None:
+    """The instruction set the native kernels of ``ops`` (an ``Ops``) run with; None: XLA's own programs."""
+    for field in ("attention", "conv", "correlation"):
+        options = getattr(getattr(ops, field, None), "options", None)
+        if options is not None:
+            return getattr(options, "isa", None)
+    return None
+
+
 def device_peak_bytes() -> int | None:
     """The default device's peak bytes in use so far (``memory_stats()['peak_bytes_in_use']``: GPUs, TPUs), or
     None where the backend keeps no such count (XLA:CPU)."""

@@ -74,7 +74,7 @@ def child(args) -> dict:
     _stage(stages, "imports")
     out = {"mode": args.mode, "crop": args.crop, "batch": args.batch, "ops": args.ops, "remat": args.remat,
            "task": args.task, "preset": args.preset, "malloc_kept": keep_freed_memory(),
-           "isa": _isa(ops)}
+           "isa": common.native_isa(ops)}
     if args.mode == "train":
         from bench.train import prepare_step
 
@@ -118,15 +118,6 @@ def child(args) -> dict:
     # what the heap gained after the first call: fragmentation of a kept heap shows here, not in one or two calls
     out["growth_after_first_call_gb"] = round(stages[f"call_{args.calls}"]["hwm_gb"] - stages["call_1"]["hwm_gb"], 3)
     return out
-
-
-def _isa(ops) -> str | None:
-    """The instruction set the native kernels of ``ops`` run with (None: XLA's own programs)."""
-    for field in ("conv", "attention", "correlation"):
-        options = getattr(getattr(ops, field, None), "options", None)
-        if options is not None:
-            return getattr(options, "isa", None)
-    return None
 
 
 def release_row(python: str, src: str, mode: str, crop: str, task: str, batch: int) -> dict:

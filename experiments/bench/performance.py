@@ -202,9 +202,7 @@ def machine_info(cpu_ops_value, cpu_ops_error: str | None) -> dict:
             "python": platform.python_version(), "platform": platform.platform(),
             "date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")}
     info["native_kernels"] = cpu_ops_value is not None
-    options = next((getattr(getattr(cpu_ops_value, f), "options", None) for f in ("attention", "conv", "correlation")
-                    if cpu_ops_value is not None and hasattr(getattr(cpu_ops_value, f), "options")), None)
-    info["instruction_set"] = getattr(options, "isa", None)
+    info["instruction_set"] = common.native_isa(cpu_ops_value)
     try:
         from ematch_jax.kernels import native
 
